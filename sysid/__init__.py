@@ -1,0 +1,32 @@
+"""sysid: differentiable grey-box identification and vibration control of a rotary flexible joint.
+
+Importing the package changes no global JAX setting. Identification needs float64: call
+``jax.config.update("jax_enable_x64", True)`` before creating arrays (the ``sysid`` command
+does this itself).
+"""
+
+from .model import COULOMB_SMOOTHING as COULOMB_SMOOTHING
+from .model import OUTPUT_NAMES as OUTPUT_NAMES
+from .model import STATE_NAMES as STATE_NAMES
+from .model import LinearModel as LinearModel
+from .model import Modes as Modes
+from .model import energy as energy
+from .model import linear_model as linear_model
+from .model import linearize as linearize
+from .model import modes as modes
+from .model import motor_gains as motor_gains
+from .model import vector_field as vector_field
+from .params import NAMED_SETS as NAMED_SETS
+from .params import PARAM_NAMES as PARAM_NAMES
+from .params import PARAM_UNITS as PARAM_UNITS
+from .params import Params as Params
+from .params import ParamsError as ParamsError
+from .params import load_params as load_params
+from .params import save_params as save_params
+from .params import spring_stiffness as spring_stiffness
+from .simulate import Trajectory as Trajectory
+from .simulate import discretize as discretize
+from .simulate import shard_batch as shard_batch
+from .simulate import simulate as simulate
+
+__version__ = "0.1.0"

@@ -1,0 +1,177 @@
+r"""The rotary flexible joint: Lagrange vector field, energy, linearisation, modes (MODEL.md §2–3).
+
+State ``x = [θ, α, θ̇, α̇]`` (rad, rad, rad/s, rad/s): hub angle θ, arm deflection α relative
+to the hub; the tip angle is θ + α. Input: motor voltage V. With τ = bV·V − Bemf·θ̇ the motor
+torque on the load shaft,
+
+    θ̈       = ( Ks α + Bl α̇ − Beq θ̇ − Tc·tanh(θ̇/ε) + τ ) / Jh
+    θ̈ + α̈  = ( −Ks α − Bl α̇ − m g h sin(θ + α) ) / Jl
+
+All functions are pure and broadcast over leading batch axes of the parameter fields and of
+``x``/``u``; they are jit-, vmap- and grad-compatible.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
+
+from .params import Params
+
+COULOMB_SMOOTHING = 0.02
+"""Default ε [rad/s] of the smooth Coulomb sign tanh(θ̇/ε)."""
+
+OUTPUT_NAMES: tuple[str, ...] = ("theta", "alpha", "tip")
+"""The rows of the output matrix C: hub angle, deflection, tip angle (all rad)."""
+
+STATE_NAMES: tuple[str, ...] = ("theta", "alpha", "theta_dot", "alpha_dot")
+"""The components of the state vector, in order."""
+
+
+def motor_gains(params: Params) -> tuple[Array, Array]:
+    """Voltage gain bV [N m/V] and back-EMF damping Bemf [N m s/rad] on the load shaft.
+
+    τ = bV·V − Bemf·θ̇ with bV = ηg ηm Kt Kg / Rm and Bemf = ηg ηm Kt Km Kg² / Rm.
+    """
+    p = params
+    gain = jnp.asarray(p.eta_g) * p.eta_m * p.Kt * p.Kg / p.Rm
+    return gain, gain * p.Km * p.Kg
+
+
+def vector_field(
+    params: Params, x: ArrayLike, u: ArrayLike, *, coulomb_smoothing: float = COULOMB_SMOOTHING
+) -> Array:
+    """Time derivative of the state, shape ``(..., 4)``, for state ``x`` (..., 4), voltage ``u`` (...)."""
+    p = params
+    x = jnp.asarray(x)
+    theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
+    b_v, b_emf = motor_gains(p)
+    torque = b_v * u - b_emf * theta_dot
+    coulomb = p.Tc * jnp.tanh(theta_dot / coulomb_smoothing)
+    hub_acc = (p.Ks * alpha + p.Bl * alpha_dot - p.Beq * theta_dot - coulomb + torque) / p.Jh
+    tip_acc = (-p.Ks * alpha - p.Bl * alpha_dot - p.m * p.g * p.h * jnp.sin(theta + alpha)) / p.Jl
+    return jnp.stack(jnp.broadcast_arrays(theta_dot, alpha_dot, hub_acc, tip_acc - hub_acc), -1)
+
+
+def energy(params: Params, x: ArrayLike) -> Array:
+    """Mechanical energy [J]: hub and link kinetic, spring and gravity potential; shape ``(...)``."""
+    p = params
+    x = jnp.asarray(x)
+    theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
+    kinetic = 0.5 * p.Jh * theta_dot**2 + 0.5 * p.Jl * (theta_dot + alpha_dot) ** 2
+    potential = 0.5 * p.Ks * alpha**2 + p.m * p.g * p.h * (1.0 - jnp.cos(theta + alpha))
+    return kinetic + potential
+
+
+class LinearModel(eqx.Module):
+    """Continuous-time state space ẋ = A x + B V, y = C x + D V (y = [θ, α, tip]).
+
+    Shapes: ``A`` (..., 4, 4), ``B`` (..., 4, 1), ``C`` (3, 4), ``D`` (3, 1); leading axes
+    follow the parameter batch.
+    """
+
+    A: Array
+    B: Array
+    C: Array
+    D: Array
+
+
+_C = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [1.0, 1.0, 0, 0]])
+
+
+def linear_model(params: Params, *, gravity: bool = True) -> LinearModel:
+    """Closed-form linear model of MODEL.md §3 (viscous damping only; Coulomb friction dropped).
+
+    ``gravity=True`` linearises about the hanging rest (A₄₁ and A₄₂ gain −m g h/Jl; no change
+    when g = 0); ``gravity=False`` is the thesis's linearisation "assuming gravity is zero".
+    """
+    p = params
+    b_v, b_emf = motor_gains(p)
+    b_eff = p.Beq + b_emf
+    jh, jl = jnp.asarray(p.Jh), jnp.asarray(p.Jl)
+    stiff_sum = p.Ks * (jh + jl) / (jh * jl)
+    grav = p.m * p.g * p.h / jl if gravity else 0.0 * jl
+    zero, one = jnp.zeros_like(jh), jnp.ones_like(jh)
+    rows = [
+        [zero, zero, one, zero],
+        [zero, zero, zero, one],
+        [zero, p.Ks / jh, -b_eff / jh, p.Bl / jh],
+        [-grav, -stiff_sum - grav, b_eff / jh, -p.Bl * (jh + jl) / (jh * jl)],
+    ]
+    shape = jnp.broadcast_shapes(*(jnp.shape(e) for row in rows for e in row))
+    A = jnp.stack([jnp.stack([jnp.broadcast_to(e, shape) for e in row], -1) for row in rows], -2)
+    Bcol = jnp.stack([zero, zero, b_v / jh, -b_v / jh], -1)[..., None]
+    Bcol = jnp.broadcast_to(Bcol, shape + (4, 1))
+    dtype = A.dtype
+    return LinearModel(A=A, B=Bcol, C=jnp.asarray(_C, dtype), D=jnp.zeros((3, 1), dtype))
+
+
+def linearize(
+    params: Params,
+    x_eq: ArrayLike | None = None,
+    u_eq: ArrayLike = 0.0,
+    *,
+    coulomb_smoothing: float = COULOMB_SMOOTHING,
+) -> LinearModel:
+    """Jacobian linearisation of :func:`vector_field` about ``(x_eq, u_eq)`` by autodiff.
+
+    Unbatched parameters (``jax.vmap`` it for a batch). ``x_eq`` defaults to the hanging rest
+    x = 0. With Tc > 0 the smoothed Coulomb term adds Tc/(ε Jh) of damping at θ̇ = 0.
+    """
+    dtype = jnp.result_type(float, *(jnp.asarray(v) for v in jax.tree.leaves(params)))
+    x_eq = jnp.zeros(4, dtype) if x_eq is None else jnp.asarray(x_eq, dtype)
+    u_eq = jnp.asarray(u_eq, dtype)
+
+    def f(x, u):
+        return vector_field(params, x, u, coulomb_smoothing=coulomb_smoothing)
+
+    A, b = jax.jacfwd(f, argnums=(0, 1))(x_eq, u_eq)
+    return LinearModel(A=A, B=b[:, None], C=jnp.asarray(_C, dtype), D=jnp.zeros((3, 1), dtype))
+
+
+class Modes(eqx.Module):
+    """Modal summary of the linear model (MODEL.md §3); leading axes follow the parameter batch.
+
+    - ``poles`` (..., 4) complex [1/s], sorted by real part (slowest first);
+    - ``free_free_hz``: (1/2π)·√(Ks (Jh+Jl)/(Jh Jl)), the thesis's ft (springs only);
+    - ``hub_fixed_hz``: (1/2π)·√(Ks/Jl), the arm mode with the hub held still;
+    - ``oscillatory_hz``: |λ|/2π of the least-damped complex pole pair of A (NaN if none);
+    - ``damping_ratio``: −Re λ/|λ| of that pair (NaN if none).
+    """
+
+    poles: np.ndarray
+    free_free_hz: np.ndarray
+    hub_fixed_hz: np.ndarray
+    oscillatory_hz: np.ndarray
+    damping_ratio: np.ndarray
+
+
+def modes(params: Params, *, gravity: bool = True) -> Modes:
+    """Poles, the three natural frequencies of MODEL.md §3 and the damping of the arm mode.
+
+    Evaluated with numpy (not traceable); ``gravity`` as in :func:`linear_model`.
+    """
+    A = np.asarray(linear_model(params, gravity=gravity).A, dtype=float)
+    poles = np.linalg.eigvals(A)
+    order = np.argsort(-poles.real, axis=-1, kind="stable")
+    poles = np.take_along_axis(poles, order, -1)
+    magnitude = np.abs(poles)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zeta = np.where(poles.imag > 1e-9 * np.maximum(magnitude, 1.0), -poles.real / magnitude,
+                        np.inf)
+    best = np.argmin(zeta, axis=-1)[..., None]
+    zeta_best = np.take_along_axis(zeta, best, -1)[..., 0]
+    omega_best = np.take_along_axis(magnitude, best, -1)[..., 0]
+    has_pair = np.isfinite(zeta_best)
+    jh, jl, ks = (np.asarray(v, dtype=float) for v in (params.Jh, params.Jl, params.Ks))
+    return Modes(
+        poles=poles,
+        free_free_hz=np.sqrt(ks * (jh + jl) / (jh * jl)) / (2 * np.pi),
+        hub_fixed_hz=np.sqrt(ks / jl) / (2 * np.pi),
+        oscillatory_hz=np.where(has_pair, omega_best / (2 * np.pi), np.nan),
+        damping_ratio=np.where(has_pair, zeta_best, np.nan),
+    )
