@@ -10,11 +10,13 @@ from .model import OUTPUT_NAMES as OUTPUT_NAMES
 from .model import STATE_NAMES as STATE_NAMES
 from .model import LinearModel as LinearModel
 from .model import Modes as Modes
+from .model import critical_voltage as critical_voltage
 from .model import energy as energy
 from .model import linear_model as linear_model
 from .model import linearize as linearize
 from .model import modes as modes
 from .model import motor_gains as motor_gains
+from .model import static_equilibrium as static_equilibrium
 from .model import vector_field as vector_field
 from .params import NAMED_SETS as NAMED_SETS
 from .params import PARAM_NAMES as PARAM_NAMES

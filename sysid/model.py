@@ -45,7 +45,7 @@ def motor_gains(params: Params) -> tuple[Array, Array]:
 def vector_field(
     params: Params, x: ArrayLike, u: ArrayLike, *, coulomb_smoothing: float = COULOMB_SMOOTHING
 ) -> Array:
-    """Time derivative of the state, shape ``(..., 4)``, for state ``x`` (..., 4), voltage ``u`` (...)."""
+    """dx/dt, shape (..., 4), at state ``x`` (..., 4) and voltage ``u`` (...) [V]."""
     p = params
     x = jnp.asarray(x)
     theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
@@ -58,7 +58,7 @@ def vector_field(
 
 
 def energy(params: Params, x: ArrayLike) -> Array:
-    """Mechanical energy [J]: hub and link kinetic, spring and gravity potential; shape ``(...)``."""
+    """Mechanical energy [J], shape (...): hub and link kinetic, spring and gravity potential."""
     p = params
     x = jnp.asarray(x)
     theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
@@ -175,3 +175,30 @@ def modes(params: Params, *, gravity: bool = True) -> Modes:
         oscillatory_hz=np.where(has_pair, omega_best / (2 * np.pi), np.nan),
         damping_ratio=np.where(has_pair, zeta_best, np.nan),
     )
+
+
+def critical_voltage(params: Params) -> Array:
+    """Voltage [V] above which a vertical arm has no static equilibrium (∞ when g = 0).
+
+    At rest the hub torque bV·V must be carried by gravity: sin(θ+α) = bV V/(m g h) ≤ 1.
+    """
+    b_v, _ = motor_gains(params)
+    return jnp.asarray(params.m) * params.g * params.h / b_v
+
+
+def static_equilibrium(params: Params, voltage: ArrayLike) -> Array:
+    """The rest state [θ, α, 0, 0] under a constant ``voltage`` (...), shape (..., 4).
+
+    α = −bV V/Ks and sin(θ + α) = bV V/(m g h), on the branch with the arm below the pivot;
+    NaN where ``voltage`` exceeds :func:`critical_voltage` (no equilibrium) or g = 0 and
+    V ≠ 0 (the hub turns forever).
+    """
+    b_v, _ = motor_gains(params)
+    torque = b_v * jnp.asarray(voltage)
+    alpha = -torque / params.Ks
+    weight = jnp.asarray(params.m) * params.g * params.h
+    ratio = jnp.where(torque == 0, 0.0, torque / jnp.where(weight > 0, weight, jnp.nan))
+    tip = jnp.where(jnp.abs(ratio) <= 1, jnp.arcsin(jnp.clip(ratio, -1, 1)), jnp.nan)
+    alpha = jnp.where(jnp.isnan(tip), jnp.nan, alpha)
+    zero = jnp.zeros_like(tip)
+    return jnp.stack(jnp.broadcast_arrays(tip - alpha, alpha, zero, zero), -1)
