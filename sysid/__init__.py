@@ -16,6 +16,7 @@ from .model import linear_model as linear_model
 from .model import linearize as linearize
 from .model import modes as modes
 from .model import motor_gains as motor_gains
+from .model import state_rates as state_rates
 from .model import static_equilibrium as static_equilibrium
 from .model import vector_field as vector_field
 from .params import NAMED_SETS as NAMED_SETS
@@ -26,6 +27,7 @@ from .params import ParamsError as ParamsError
 from .params import load_params as load_params
 from .params import save_params as save_params
 from .params import spring_stiffness as spring_stiffness
+from .simulate import SimulationError as SimulationError
 from .simulate import Trajectory as Trajectory
 from .simulate import discretize as discretize
 from .simulate import shard_batch as shard_batch

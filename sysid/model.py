@@ -46,15 +46,28 @@ def vector_field(
     params: Params, x: ArrayLike, u: ArrayLike, *, coulomb_smoothing: float = COULOMB_SMOOTHING
 ) -> Array:
     """dx/dt, shape (..., 4), at state ``x`` (..., 4) and voltage ``u`` (...) [V]."""
-    p = params
     x = jnp.asarray(x)
-    theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
+    rates = state_rates(params, *(x[..., i] for i in range(4)), u,
+                        coulomb_smoothing=coulomb_smoothing)
+    return jnp.stack(jnp.broadcast_arrays(*rates), -1)
+
+
+def state_rates(
+    params: Params, theta, alpha, theta_dot, alpha_dot, u, *,
+    coulomb_smoothing: float = COULOMB_SMOOTHING,
+) -> tuple[Array, Array, Array, Array]:
+    """The four components of dx/dt from the four state components (any broadcast shapes).
+
+    The component form of :func:`vector_field`, for callers that keep the batch on the minor
+    axis (the nonlinear simulator).
+    """
+    p = params
     b_v, b_emf = motor_gains(p)
     torque = b_v * u - b_emf * theta_dot
     coulomb = p.Tc * jnp.tanh(theta_dot / coulomb_smoothing)
     hub_acc = (p.Ks * alpha + p.Bl * alpha_dot - p.Beq * theta_dot - coulomb + torque) / p.Jh
     tip_acc = (-p.Ks * alpha - p.Bl * alpha_dot - p.m * p.g * p.h * jnp.sin(theta + alpha)) / p.Jl
-    return jnp.stack(jnp.broadcast_arrays(theta_dot, alpha_dot, hub_acc, tip_acc - hub_acc), -1)
+    return theta_dot, alpha_dot, hub_acc, tip_acc - hub_acc
 
 
 def energy(params: Params, x: ArrayLike) -> Array:

@@ -4,11 +4,13 @@ Sampling convention (MODEL.md §1): row k holds t_k = k·dt and the state at t_k
 u_k is held on [t_k, t_{k+1}). Two methods:
 
 - ``"zoh"``: the exact zero-order-hold discretisation (matrix exponential) of the linear
-  model about the hanging rest (:func:`sysid.model.linear_model`), run as a two-level blocked
-  recursion so each sequential step does batched work (small float64 scans are slow on CPU).
+  model about the hanging rest (:func:`sysid.model.linear_model`), evaluated in blocks as one
+  matrix product so that only one step in ~20 is sequential (small float64 scans are slow
+  on CPU, jax issue 36799).
 - ``"ode"``: the nonlinear model (gravity, Coulomb friction) integrated by diffrax with an
   adaptive Tsit5 step and the solver restarted at every sample, so the held input never
-  crosses a step.
+  crosses a step. A batch is one vectorised system with shared steps, controlled by the
+  worst trajectory's error.
 
 Float64 is recommended (``jax.config.update("jax_enable_x64", True)`` before any array is
 made); ``import sysid`` does not change it.
@@ -27,7 +29,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from .model import COULOMB_SMOOTHING, linear_model, vector_field
+from .model import COULOMB_SMOOTHING, linear_model, state_rates
 from .params import Params
 
 METHODS = ("zoh", "ode")
@@ -84,77 +86,106 @@ def discretize(params: Params, dt: ArrayLike) -> tuple[Array, Array]:
     return e[..., :4, :4], e[..., :4, 4]
 
 
-def _apply(a: Array, z: Array) -> Array:
-    """a @ z on the last axis; ``a`` (P, 4, 4), ``z`` (P or B, ..., 4) with P ∈ {1, B}."""
-    a = a.reshape(a.shape[:1] + (1,) * (z.ndim - 2) + a.shape[1:])
-    return jnp.sum(a * z[..., None, :], -1)
+def _block_length(n: int) -> int:
+    """Block length L for :func:`_zoh`: about 16–32, a divisor of ``n`` when one is near."""
+    if n <= 32:
+        return n
+    for length in (25, 20, 24, 16, 32, 30, 28, 18, 22, 26, 27, 21, 19, 17, 23, 29, 31):
+        if n % length == 0:
+            return length
+    return 24
 
 
 def _zoh(ad: Array, bd: Array, u: Array, x0: Array) -> Array:
     """States (B, N, 4) of x_{k+1} = Ad x_k + Bd u_k; ``ad`` (P,4,4), ``bd`` (P,4), P ∈ {1, B}.
 
-    Two levels: the N samples are cut into nb blocks of L ≈ √(N/2); a scan over the L
-    in-block steps runs all blocks at once (first from zero, to get each block's forced end
-    state), a scan over the nb blocks chains the block start states with Ad^L, and a second
-    in-block scan produces every state. About 2L + nb sequential steps instead of N.
+    Blocked so that nearly all work is one matrix product with the output in its final
+    layout: the N samples are cut into nb blocks of L; the state at step i of block b is
+    Ad^i s_b + Σ_{j<i} Ad^{i−1−j} Bd u_{b,j}, i.e. [s_b, u_b] (4+L) times a fixed
+    (4+L) × 4L matrix of matrix powers and Markov parameters. Only the block starts s_b are
+    chained sequentially (nb steps on the whole batch, batch along the minor axis).
     """
     batch, n = u.shape
-    length = max(1, round(math.sqrt(n / 2)))
+    length = _block_length(n)
     n_blocks = -(-n // length)
     u_blocks = jnp.pad(u, ((0, 0), (0, n_blocks * length - n))).reshape(batch, n_blocks, length)
-    u_steps = jnp.moveaxis(u_blocks, -1, 0)  # (L, B, nb)
-    bd_b = bd[:, None, :]
 
-    def in_block(z, u_k):
-        return _apply(ad, z) + bd_b * u_k[..., None], z
+    def next_power(power, _):
+        return power @ ad, power
 
-    forced_end, _ = jax.lax.scan(in_block, jnp.zeros((batch, n_blocks, 4), u.dtype), u_steps)
-    ad_block = jnp.linalg.matrix_power(ad, length)
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=ad.dtype), ad.shape)
+    ad_block, powers = jax.lax.scan(next_power, eye, None, length=length)
+    powers = jnp.moveaxis(powers, 0, 1)  # (P, L, 4, 4): Ad^i
+    markov = jnp.einsum("pirc,pc->pir", powers, bd)  # (P, L, 4): Ad^i Bd
+    lag = jnp.arange(length)[:, None] - 1 - jnp.arange(length)[None, :]
+    forced = jnp.where((lag >= 0)[None, :, :, None], markov[:, jnp.clip(lag, 0, None)], 0.0)
+    # forced (P, L_i, L_j, 4): response at step i to u_j; the block end is Ad^{L-1-j} Bd u_j
+    ends = jnp.einsum("pjr,bnj->bnr", markov[:, ::-1], u_blocks) if ad.shape[0] == 1 else \
+        jnp.einsum("bjr,bnj->bnr", markov[:, ::-1], u_blocks)
+    a_block = jnp.moveaxis(ad_block, 0, -1)  # (4, 4, P)
 
-    def across_blocks(s, end):
-        return _apply(ad_block, s) + end, s
+    def chain(start, end):  # start, end (4, B)
+        return jnp.stack([sum(a_block[r, c] * start[c] for c in range(4)) for r in range(4)]) \
+            + end, start
 
-    _, starts = jax.lax.scan(across_blocks, x0, jnp.moveaxis(forced_end, 1, 0))
-    _, states = jax.lax.scan(in_block, jnp.moveaxis(starts, 0, 1), u_steps)  # (L, B, nb, 4)
-    states = jnp.transpose(states, (1, 2, 0, 3)).reshape(batch, n_blocks * length, 4)
-    return states[:, :n]
+    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, 4, B)
+    lhs = jnp.concatenate([jnp.transpose(starts, (2, 0, 1)), u_blocks], -1)  # (B, nb, 4+L)
+    rhs = jnp.concatenate([jnp.swapaxes(powers, -1, -2).transpose(0, 2, 1, 3),
+                           forced.transpose(0, 2, 1, 3)], 1)  # (P, 4+L, L, 4)
+    rhs = rhs.reshape(rhs.shape[0], 4 + length, 4 * length)
+    if ad.shape[0] == 1:
+        states = (lhs.reshape(-1, 4 + length) @ rhs[0]).reshape(batch, n_blocks * length, 4)
+    else:
+        states = jnp.matmul(lhs, rhs).reshape(batch, n_blocks * length, 4)
+    return states if n_blocks * length == n else states[:, :n]
 
 
 def _ode(
     params: Params, u: Array, x0: Array, dt: Array, *, rtol: float, atol: float,
     max_steps: int, coulomb_smoothing: float,
 ) -> Array:
-    """States (B, N, 4) of the nonlinear model; parameter leaves of shape () or (B,)."""
-    term = diffrax.ODETerm(
-        lambda t, y, args: vector_field(args[0], y, args[1], coulomb_smoothing=coulomb_smoothing)
-    )
+    """States (B, N, 4) of the nonlinear model, and whether the solver failed in any sample.
+
+    Parameter leaves have shape () or (B,).
+
+    The batch is integrated as one system with the state as (4, B), so every operation is
+    vectorised over the batch; the steps are shared and the error norm is the worst
+    trajectory's RMS error, so each trajectory meets the tolerances on its own.
+    """
+
+    def rates(t, y, u_k):
+        return jnp.stack(jnp.broadcast_arrays(*state_rates(
+            params, y[0], y[1], y[2], y[3], u_k, coulomb_smoothing=coulomb_smoothing)))
+
+    def worst_rms(error):
+        return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=0)))
+
+    term = diffrax.ODETerm(rates)
     solver = diffrax.Tsit5()
-    controller = diffrax.PIDController(rtol=rtol, atol=atol)
-
-    def one_sample(p, x, u_k):
-        sol = diffrax.diffeqsolve(
-            term, solver, 0.0, dt, dt, x, args=(p, u_k), stepsize_controller=controller,
-            saveat=diffrax.SaveAt(t1=True), max_steps=max_steps,
-        )
-        return sol.ys[-1]
-
-    param_axes = jax.tree.map(lambda leaf: 0 if jnp.ndim(leaf) else None, params)
-    step_all = jax.vmap(one_sample, in_axes=(param_axes, 0, 0))
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
 
     @jax.checkpoint
-    def body(x, u_k):
-        return step_all(params, x, u_k), x
+    def one_sample(carry, u_k):
+        y, failed = carry
+        sol = diffrax.diffeqsolve(
+            term, solver, 0.0, dt, dt, y, args=u_k, stepsize_controller=controller,
+            saveat=diffrax.SaveAt(t1=True), max_steps=max_steps, throw=False,
+        )
+        failed = failed | (sol.result != diffrax.RESULTS.successful)
+        return (sol.ys[-1], failed), y
 
-    _, states = jax.lax.scan(body, x0, u.T)
-    return jnp.moveaxis(states, 0, 1)
+    (_, failed), states = jax.lax.scan(one_sample, (x0.T, jnp.array(False)), u.T)
+    return jnp.transpose(states, (2, 0, 1)), failed
 
 
 @functools.partial(
     jax.jit, static_argnames=("method", "rtol", "atol", "max_steps", "coulomb_smoothing")
 )
 def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoothing):
-    leaves = [jnp.asarray(v) for v in jax.tree.leaves(params)]
-    param_batch = jnp.broadcast_shapes(*(leaf.shape for leaf in leaves))
+    """(t (N,), x (batch..., N, 4)); parameter leaves are cast to the dtype of ``u``."""
+    params = jax.tree.map(lambda leaf: jnp.asarray(leaf, u.dtype), params)
+    x0 = x0.astype(u.dtype)
+    param_batch = jnp.broadcast_shapes(*(leaf.shape for leaf in jax.tree.leaves(params)))
     batch = jnp.broadcast_shapes(param_batch, u.shape[:-1], x0.shape[:-1])
     n = u.shape[-1]
     flat = math.prod(batch)
@@ -169,18 +200,31 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
     p_flat = jax.tree.map(flatten_params, params)
     if method == "zoh":
         ad, bd = discretize(p_flat, dt)
-        ad, bd = ad.reshape(-1, 4, 4), bd.reshape(-1, 4)
-        x = _zoh(ad, bd, u_flat, x0_flat)
+        x = _zoh(ad.reshape(-1, 4, 4), bd.reshape(-1, 4), u_flat, x0_flat)
+        solver_failed = jnp.array(False)
     else:
-        x = _ode(p_flat, u_flat, x0_flat, dt, rtol=rtol, atol=atol, max_steps=max_steps,
-                 coulomb_smoothing=coulomb_smoothing)
-    x = eqx.error_if(
-        x, ~jnp.all(jnp.isfinite(x)),
-        "simulation produced non-finite states: check the parameters (positive inertias, "
-        "stiffness and resistance), the input and dt",
-    )
-    t = jnp.arange(n, dtype=u.dtype) * dt
-    return Trajectory(t=t, u=u_flat.reshape(batch + (n,)), x=x.reshape(batch + (n, 4)))
+        x, solver_failed = _ode(p_flat, u_flat, x0_flat, dt, rtol=rtol, atol=atol,
+                                max_steps=max_steps, coulomb_smoothing=coulomb_smoothing)
+    # Both recursions carry a non-finite state forward, so the last state tells.
+    status = jnp.where(solver_failed, _SOLVER_FAILED,
+                       jnp.where(jnp.all(jnp.isfinite(x[:, -1])), _OK, _NON_FINITE))
+    return jnp.arange(n, dtype=u.dtype) * dt, x.reshape(batch + (n, 4)), status
+
+
+_OK, _NON_FINITE, _SOLVER_FAILED = 0, 1, 2
+
+
+class SimulationError(RuntimeError):
+    """A simulation failed: the adaptive solver gave up, or a state became non-finite."""
+
+
+def _failure_message(status: int, max_steps: int) -> str:
+    if status == _SOLVER_FAILED:
+        return (f"the ODE solver failed within a sample (more than max_steps={max_steps} steps, "
+                "or a non-finite state): increase max_steps, loosen rtol/atol, or check the "
+                "parameters")
+    return ("simulation produced non-finite states: check the parameters (positive inertias, "
+            "stiffness and resistance), the input and dt")
 
 
 def simulate(
@@ -190,36 +234,47 @@ def simulate(
     dt: float,
     x0: ArrayLike | None = None,
     method: str = "zoh",
-    rtol: float = 1e-9,
-    atol: float = 1e-11,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
     max_steps: int = 256,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
 ) -> Trajectory:
     """Simulate voltage records ``u`` (..., N) [V] sampled at ``dt`` [s] from ``x0`` (..., 4).
 
     Leading batch axes of the parameter fields, of ``u`` and of ``x0`` broadcast together;
-    the result has ``x`` of shape (batch..., N, 4). ``method`` is ``"zoh"`` (exact ZOH of the
-    linear model about the hanging rest) or ``"ode"`` (the nonlinear model, adaptive Tsit5
-    with tolerances ``rtol``/``atol`` restarted at each sample, at most ``max_steps`` steps
-    per sample). Jitted: a call with new values of the same shapes does not recompile.
-    Differentiable in ``params``, ``u`` and ``x0``. Raises if the solver fails or a state
-    becomes non-finite.
+    the result has ``x`` of shape (batch..., N, 4) and ``u`` broadcast to (batch..., N).
+    ``method`` is ``"zoh"`` (exact ZOH of the linear model about the hanging rest) or
+    ``"ode"`` (the nonlinear model, adaptive Tsit5 with tolerances ``rtol``/``atol``,
+    restarted at each sample, at most ``max_steps`` steps per sample). Jitted: a call with
+    new values of the same shapes does not recompile. Differentiable in ``params``, ``u`` and
+    ``x0``. Raises :class:`SimulationError` if the solver fails or a state becomes
+    non-finite (inside a caller's ``jit``, an ``equinox`` runtime error with the same text).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if isinstance(dt, int | float | np.floating) and not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     u = jnp.asarray(u)
-    dtype = jnp.result_type(float, u.dtype)
-    u = u.astype(dtype)
     if u.ndim == 0:
         raise ValueError("u must have a time axis: shape (..., N)")
-    x0 = jnp.zeros(4, dtype) if x0 is None else jnp.asarray(x0, dtype)
+    if not jnp.issubdtype(u.dtype, jnp.floating):
+        u = u.astype(jnp.result_type(float))
+    if x0 is None:
+        x0 = np.zeros(4, u.dtype)
+    elif not isinstance(x0, jax.Array):
+        x0 = np.asarray(x0, u.dtype)
     if x0.shape[-1:] != (4,):
         raise ValueError(f"x0 must have shape (..., 4), got {x0.shape}")
-    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
-    return _simulate(params, u, x0, jnp.asarray(dt, dtype), method=method, rtol=rtol,
-                     atol=atol, max_steps=max_steps, coulomb_smoothing=coulomb_smoothing)
+    t, x, status = _simulate(params, u, x0, dt, method=method, rtol=rtol, atol=atol,
+                             max_steps=max_steps, coulomb_smoothing=coulomb_smoothing)
+    if isinstance(status, jax.core.Tracer):  # inside the caller's jit/grad: fail at run time
+        x = eqx.error_if(x, status == _NON_FINITE, _failure_message(_NON_FINITE, max_steps))
+        x = eqx.error_if(x, status == _SOLVER_FAILED, _failure_message(_SOLVER_FAILED, max_steps))
+    elif int(status) != _OK:
+        raise SimulationError(_failure_message(int(status), max_steps))
+    if u.shape != x.shape[:-1]:
+        u = jnp.broadcast_to(u, x.shape[:-1])
+    return Trajectory(t=t, u=u, x=x)
 
 
 def shard_batch(tree, *, devices=None):

@@ -232,7 +232,9 @@ def test_batch_equals_loop(method):
         for j in range(3):
             single = sysid.simulate(V.replace(Ks=float(ks[i, 0])), u[j], dt=DT, x0=x0,
                                     method=method)
-            np.testing.assert_allclose(batched.x[i, j], single.x, rtol=1e-9, atol=1e-12)
+            # ode batches share adaptive steps: equal to within the solver tolerance
+            tol = 1e-12 if method == "zoh" else 1e-8
+            np.testing.assert_allclose(batched.x[i, j], single.x, rtol=0, atol=tol)
 
 
 def test_batched_initial_states_and_jl():
@@ -293,12 +295,22 @@ def test_sharded_batch_equals_single_device(tmp_path):
 
 def test_unstable_parameters_raise_instead_of_returning_nan():
     unstable = V.replace(Ks=-50.0, g=0.0)  # a negative spring: exponential blow-up
-    with pytest.raises(Exception, match="non-finite states"):
+    with pytest.raises(sysid.SimulationError, match="non-finite states"):
         sysid.simulate(unstable, np.zeros(20000), dt=DT, x0=[0, 0.1, 0, 0])
+    with pytest.raises(sysid.SimulationError, match="non-finite states|solver failed"):
+        sysid.simulate(unstable, np.zeros(20000), dt=DT, x0=[0, 0.1, 0, 0], method="ode")
+
+
+def test_failures_inside_a_callers_jit_still_raise():
+    run = jax.jit(lambda ks: sysid.simulate(V.replace(Ks=ks, g=0.0), jnp.zeros(20000), dt=DT,
+                                            x0=jnp.array([0, 0.1, 0, 0])).x)
+    assert np.all(np.isfinite(run(1.6)))
+    with pytest.raises(Exception, match="non-finite states"):
+        jax.block_until_ready(run(-50.0))
 
 
 def test_solver_step_limit_is_reported():
-    with pytest.raises(Exception, match="maximum number of solver steps"):
+    with pytest.raises(sysid.SimulationError, match="max_steps=1"):
         sysid.simulate(V, np.ones(10), dt=DT, method="ode", max_steps=1, rtol=1e-14, atol=1e-16)
 
 
