@@ -5,6 +5,7 @@ Importing the package changes no global JAX setting. Identification needs float6
 does this itself).
 """
 
+from . import signals as signals
 from .model import COULOMB_SMOOTHING as COULOMB_SMOOTHING
 from .model import OUTPUT_NAMES as OUTPUT_NAMES
 from .model import STATE_NAMES as STATE_NAMES
@@ -27,6 +28,7 @@ from .params import ParamsError as ParamsError
 from .params import load_params as load_params
 from .params import save_params as save_params
 from .params import spring_stiffness as spring_stiffness
+from .signals import SignalError as SignalError
 from .simulate import SimulationError as SimulationError
 from .simulate import Trajectory as Trajectory
 from .simulate import discretize as discretize

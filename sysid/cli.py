@@ -1,0 +1,322 @@
+"""The ``sysid`` command line.
+
+``sysid simulate --params quanser2010 --input step:1 --duration 4 --dt 0.002 --out sim.csv``
+simulates a voltage record and writes a CSV with the header
+``t,u,theta,alpha,theta_dot,alpha_dot,tip`` (SI units; row k is t_k = k·dt, the voltage held
+on [t_k, t_{k+1}) and the state at t_k, MODEL.md §1). Every check runs before the simulation
+and nothing is written unless all of it succeeds. Bad input is reported as one line on stderr
+with exit status 2; a failed simulation with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import math
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import sysid
+
+from . import signals
+from .params import ParamsError, validate
+from .simulate import METHODS, Trajectory
+
+CSV_COLUMNS: tuple[str, ...] = ("t", "u", "theta", "alpha", "theta_dot", "alpha_dot", "tip")
+"""Columns of the ``simulate`` output file, in order."""
+
+
+class CommandError(Exception):
+    """Bad input (status 2) or a failed run (status 1), reported as one line."""
+
+    def __init__(self, message: str, *, status: int = 2):
+        super().__init__(message)
+        self.status = status
+
+
+class _UsageError(Exception):
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (no usage dump), reported by :func:`main`."""
+
+    def error(self, message: str):
+        raise _UsageError(self.prog, message)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="sysid",
+        description="Simulation and identification of the Quanser SRV02 + ROTFLEX flexible joint.",
+    )
+    parser.add_argument("--version", action="version", version=f"sysid {sysid.__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = commands.add_parser(
+        "simulate", help="simulate a voltage record and write the states as CSV",
+        description="Simulate a voltage record and write t,u,theta,alpha,theta_dot,alpha_dot,tip "
+        "(SI units) as CSV. Row k holds t_k = k*dt, the voltage held on [t_k, t_k+1) and the "
+        "state at t_k.",
+    )
+    sim.set_defaults(handler=_simulate, prog=sim.prog)
+    sim.add_argument("--params", required=True, metavar="SET|PATH.json",
+                     help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
+    sim.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+    sim.add_argument("--input", required=True, metavar="SPEC",
+                     help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
+                     "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
+                     "sample); A in V")
+    sim.add_argument("--duration", required=True, type=float, metavar="S",
+                     help="record length in s: N = round(duration/dt) samples")
+    sim.add_argument("--dt", required=True, type=float, metavar="S", help="sample time in s")
+    sim.add_argument("--method", choices=METHODS, default="zoh",
+                     help="zoh: exact ZOH of the linear model; ode: nonlinear model (diffrax)")
+    sim.add_argument("--x0", metavar="TH,AL,THD,ALD",
+                     help="initial state in rad and rad/s (default 0; write --x0=-0.1,0,0,0 "
+                     "when the first value is negative)")
+    sim.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV file")
+    sim.add_argument("--plot", metavar="FILE.png", help="also write a PNG figure")
+    sim.add_argument("--force", action="store_true", help="overwrite existing output files")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``sysid`` command with ``argv`` (default ``sys.argv[1:]``); returns the status."""
+    jax.config.update("jax_enable_x64", True)
+    parser = _build_parser()
+    try:
+        args, unknown = parser.parse_known_args(argv)
+        if unknown:
+            raise _UsageError(getattr(args, "prog", parser.prog),
+                              f"unrecognized arguments: {' '.join(unknown)}")
+    except _UsageError as err:
+        _report(err.prog, str(err))
+        return 2
+    except SystemExit as done:  # --help and --version print and exit
+        return done.code if isinstance(done.code, int) else 0
+    try:
+        return args.handler(args)
+    except CommandError as err:
+        _report(args.prog, str(err))
+        return err.status
+
+
+def _report(prog: str, message: str) -> None:
+    print(f"{prog}: error: {message}".replace("\n", " "), file=sys.stderr)
+
+
+# --- simulate --------------------------------------------------------------------------------
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    n, dt = _record_length(args.duration, args.dt)
+    x0 = _initial_state(args.x0)
+    params, label = _parameters(args.params, args.set)
+    out = _output_path(args.out, "--out", force=args.force)
+    plot = _output_path(args.plot, "--plot", force=args.force) if args.plot else None
+    if plot is not None and os.path.realpath(plot) == os.path.realpath(out):
+        raise CommandError(f"--plot {args.plot}: is the same file as --out")
+    u = _voltage(args.input, n, dt)
+
+    x = _run(params, u, dt=dt, x0=x0, method=args.method)
+    t = dt * np.arange(n)
+    table = np.column_stack([t, u, x, x[:, 0] + x[:, 1]])
+    title = f"{label}: {args.input}, {args.method}, dt = {dt * 1e3:g} ms"
+    _write_outputs(table, out, plot, title=title)
+
+    written = f"wrote {n} rows to {args.out}"
+    if plot is not None:
+        written += f" and a plot to {args.plot}"
+    print(f"{written} ({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
+    return 0
+
+
+def _record_length(duration: float, dt: float) -> tuple[int, float]:
+    if not (math.isfinite(dt) and dt > 0):
+        raise CommandError(f"--dt must be a positive, finite number of seconds, got {dt:g}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise CommandError(f"--duration must be a positive, finite number of seconds, "
+                           f"got {duration:g}")
+    n = round(duration / dt)
+    if n < 2:
+        raise CommandError(f"--duration {duration:g} s at --dt {dt:g} s gives N = {n} samples; "
+                           "at least 2 are needed")
+    return n, dt
+
+
+def _initial_state(text: str | None) -> np.ndarray | None:
+    if text is None:
+        return None
+    fields = text.split(",")
+    if len(fields) != 4:
+        raise CommandError(f"--x0 {text!r}: needs 4 comma-separated numbers TH,AL,THD,ALD "
+                           f"(rad, rad, rad/s, rad/s), got {len(fields)}")
+    values = []
+    for name, field in zip(sysid.STATE_NAMES, fields, strict=True):
+        try:
+            value = float(field)
+        except ValueError:
+            raise CommandError(f"--x0 {text!r}: {name} {field!r} is not a number") from None
+        if not math.isfinite(value):
+            raise CommandError(f"--x0 {text!r}: {name} {field!r} is not finite")
+        values.append(value)
+    return np.array(values)
+
+
+def _parameters(source: str, overrides: list[str]) -> tuple[sysid.Params, str]:
+    """The ``--params`` set with the ``--set`` overrides, and a label naming both."""
+    try:
+        base = sysid.load_params(source)
+    except ParamsError as err:
+        raise CommandError(f"--params: {err}") from None
+    changes: dict[str, float] = {}
+    given: dict[str, str] = {}
+    for item in overrides:
+        for assignment in item.split(","):
+            name, sep, text = (part.strip() for part in assignment.partition("="))
+            if not sep or not name:
+                raise CommandError(f"--set {item!r}: expected NAME=VALUE, got {assignment!r}")
+            try:
+                changes[name] = float(text)
+                given[name] = text
+            except ValueError:
+                raise CommandError(f"--set {name}: value {text!r} is not a number") from None
+    if not changes:
+        return base, source
+    try:
+        merged = validate({**base.to_dict(), **changes}, source="--set")
+    except ParamsError as err:
+        raise CommandError(str(err)) from None
+    params = base.replace(**{name: merged[name] for name in changes})
+    label = f"{source} with " + ", ".join(f"{k}={v}" for k, v in given.items())
+    return params, label
+
+
+def _output_path(text: str, flag: str, *, force: bool) -> Path:
+    path = Path(text)
+    folder = path.parent
+    if not folder.is_dir():
+        raise CommandError(f"{flag} {text}: folder {str(folder)!r} does not exist")
+    if path.is_dir():
+        raise CommandError(f"{flag} {text}: is a folder, not a file")
+    if (path.exists() or path.is_symlink()) and not force:
+        raise CommandError(f"{flag} {text}: file exists (pass --force to overwrite it)")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CommandError(f"{flag} {text}: folder {str(folder)!r} is not writable")
+    return path
+
+
+def _voltage(spec: str, n: int, dt: float) -> np.ndarray:
+    if spec.startswith("file:"):
+        return _read_voltage_csv(spec[len("file:"):], n)
+    try:
+        return signals.from_spec(spec, n, dt)
+    except signals.SignalError as err:
+        raise CommandError(f"--input: {err}") from None
+
+
+def _read_voltage_csv(name: str, n: int) -> np.ndarray:
+    """Column ``u`` of a CSV file with a header row; exactly ``n`` data rows, all finite."""
+    where = f"--input file:{name}"
+    if not name:
+        raise CommandError(f"{where}: no file name after 'file:' (expected file:PATH.csv)")
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        with open(name, newline="", encoding="utf-8-sig") as stream:
+            reader = csv.reader(stream)
+            for row in reader:
+                if row:  # blank lines carry no sample
+                    rows.append((reader.line_num, row))
+    except FileNotFoundError:
+        raise CommandError(f"{where}: file not found") from None
+    except IsADirectoryError:
+        raise CommandError(f"{where}: is a folder, not a file") from None
+    except UnicodeDecodeError:
+        raise CommandError(f"{where}: not a UTF-8 text (CSV) file") from None
+    except csv.Error as err:
+        raise CommandError(f"{where}: not valid CSV near line {reader.line_num} ({err})") from None
+    except OSError as err:
+        raise CommandError(f"{where}: cannot read the file ({err.strerror})") from None
+    if not rows:
+        raise CommandError(f"{where}: the file is empty (expected a header row with a column "
+                           "'u', then one row per sample)")
+    header = [cell.strip() for cell in rows[0][1]]
+    if header.count("u") != 1:
+        problem = "appears more than once" if "u" in header else "is missing"
+        raise CommandError(f"{where}: column 'u' {problem} in the header row (columns: "
+                           f"{', '.join(repr(c) for c in header)})")
+    column = header.index("u")
+    data = rows[1:]
+    if len(data) != n:
+        raise CommandError(f"{where}: has {len(data)} data rows in column 'u', but "
+                           f"round(duration/dt) = {n} are needed")
+    u = np.empty(n)
+    for k, (line, row) in enumerate(data):
+        at = f"{where}: row {k + 1} (line {line}), column 'u'"
+        if len(row) <= column:
+            raise CommandError(f"{at}: no value (the row has {len(row)} cells)")
+        try:
+            u[k] = float(row[column])
+        except ValueError:
+            raise CommandError(f"{at}: {row[column]!r} is not a number") from None
+        if not math.isfinite(u[k]):
+            raise CommandError(f"{at}: {row[column]!r} is not finite")
+    return u
+
+
+def _run(params: sysid.Params, u: np.ndarray, *, dt: float, x0: np.ndarray | None,
+         method: str) -> np.ndarray:
+    """States (N, 4) of the simulation; a solver failure becomes a CommandError (status 1)."""
+    try:
+        return np.asarray(sysid.simulate(params, u, dt=dt, x0=x0, method=method).x)
+    except sysid.SimulationError as err:
+        raise CommandError(f"simulation failed: {err}", status=1) from None
+
+
+def _write_outputs(table: np.ndarray, out: Path, plot: Path | None, *, title: str) -> None:
+    """Write the CSV (and the PNG) to temporary files beside them, then rename both."""
+    temporaries: list[Path] = []
+    target = out
+
+    def temporary(path: Path) -> Path:
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        temporaries.append(tmp)
+        return tmp
+
+    try:
+        csv_tmp = temporary(out)
+        with open(csv_tmp, "w", newline="") as stream:
+            stream.write(",".join(CSV_COLUMNS) + "\n")
+            # repr of a float is the shortest text that reads back to the same float64
+            stream.writelines(",".join(map(repr, row)) + "\n" for row in table.tolist())
+        if plot is not None:
+            from .plots import plot_trajectory  # matplotlib only when a plot is asked for
+
+            target = plot
+            png_tmp = temporary(plot)
+            trajectory = Trajectory(t=table[:, 0], u=table[:, 1], x=table[:, 2:6])
+            plot_trajectory(trajectory, png_tmp, title=title)
+        target = out
+        os.replace(csv_tmp, out)
+        if plot is not None:
+            target = plot
+            os.replace(png_tmp, plot)
+    except OSError as err:
+        raise CommandError(f"cannot write {target} ({err.strerror})", status=1) from None
+    finally:
+        for tmp in temporaries:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,34 @@
+"""sysid.plots: the trajectory figure, and matplotlib staying out of the core import."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import sysid
+from sysid.plots import plot_trajectory
+
+
+def test_plot_trajectory_writes_a_png(tmp_path):
+    params = sysid.load_params("quanser2010")
+    traj = sysid.simulate(params, np.ones(1001), dt=0.002)
+    path = tmp_path / "step.figure"  # written as PNG whatever the extension
+    plot_trajectory(traj, path, title="step")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_trajectory_rejects_a_batch(tmp_path):
+    params = sysid.load_params("quanser2010")
+    traj = sysid.simulate(params, np.ones((2, 1001)), dt=0.002)
+    with pytest.raises(ValueError, match="unbatched trajectory"):
+        plot_trajectory(traj, tmp_path / "batch.png")
+    assert not (tmp_path / "batch.png").exists()
+
+
+def test_core_and_cli_import_without_matplotlib():
+    code = ("import sys, sysid, sysid.signals, sysid.cli; "
+            "assert not any(m.startswith('matplotlib') for m in sys.modules), 'matplotlib'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
