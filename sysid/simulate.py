@@ -146,11 +146,14 @@ def _ode(
 ) -> Array:
     """States (B, N, 4) of the nonlinear model, and whether the solver failed in any sample.
 
-    Parameter leaves have shape () or (B,).
-
-    The batch is integrated as one system with the state as (4, B), so every operation is
-    vectorised over the batch; the steps are shared and the error norm is the worst
-    trajectory's RMS error, so each trajectory meets the tolerances on its own.
+    Parameter leaves have shape () or (B,). The batch is integrated as one system with the
+    state as (4, B), so every operation is vectorised over the batch; steps are shared and
+    the error norm is the worst trajectory's RMS error, so each trajectory meets the
+    tolerances on its own. The record is first run with one Tsit5 step per sample; when every
+    step's embedded error estimate meets rtol/atol (the test an adaptive controller applies
+    to a first step of dt) that is the answer, otherwise the whole record is solved again
+    with an adaptive ``diffeqsolve`` per sample. The straight-line first pass keeps the
+    forward pass and its gradient free of per-sample loop overhead.
     """
 
     def rates(t, y, u_k):
@@ -165,17 +168,35 @@ def _ode(
     controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
 
     @jax.checkpoint
-    def one_sample(carry, u_k):
+    def one_step(y, u_k):
+        state = solver.init(term, 0.0, dt, y, u_k)
+        y1, y_error, _, _, _ = solver.step(term, 0.0, dt, y, u_k, state, made_jump=False)
+        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
+        return y1, (y.T, worst_rms(y_error / scale))  # rows (B, 4): a cheap final transpose
+
+    @jax.checkpoint
+    def adaptive_sample(carry, u_k):
         y, failed = carry
         sol = diffrax.diffeqsolve(
             term, solver, 0.0, dt, dt, y, args=u_k, stepsize_controller=controller,
             saveat=diffrax.SaveAt(t1=True), max_steps=max_steps, throw=False,
         )
-        failed = failed | (sol.result != diffrax.RESULTS.successful)
-        return (sol.ys[-1], failed), y
+        return (sol.ys[-1], failed | (sol.result != diffrax.RESULTS.successful)), y.T
 
-    (_, failed), states = jax.lax.scan(one_sample, (x0.T, jnp.array(False)), u.T)
-    return jnp.transpose(states, (2, 0, 1)), failed
+    def adaptive():
+        (_, failed), states = jax.lax.scan(adaptive_sample, (x0.T, jnp.array(False)), u.T)
+        return states, failed
+
+    _, (one_step_states, errors) = jax.lax.scan(one_step, x0.T, u.T)
+    # errors is NaN where a state went non-finite, which also sends us to the adaptive path
+    states, failed = jax.lax.cond(jnp.all(errors <= 1.0),
+                                  lambda: (one_step_states, jnp.array(False)), adaptive)
+    return jnp.swapaxes(states, 0, 1), failed
+
+
+_ODE_CHUNK = 1024
+"""Batch size above which ``"ode"`` runs chunk by chunk, so that its working set stays in
+cache (about 1.2× faster at B = 8192 on a 2-core CPU; ``"zoh"`` gains nothing from it)."""
 
 
 @functools.partial(
@@ -198,13 +219,36 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
         return jnp.broadcast_to(leaf, batch).reshape(flat)
 
     p_flat = jax.tree.map(flatten_params, params)
-    if method == "zoh":
-        ad, bd = discretize(p_flat, dt)
-        x = _zoh(ad.reshape(-1, 4, 4), bd.reshape(-1, 4), u_flat, x0_flat)
-        solver_failed = jnp.array(False)
+
+    def run(p, u_chunk, x0_chunk):
+        if method == "zoh":
+            ad, bd = discretize(p, dt)
+            return _zoh(ad.reshape(-1, 4, 4), bd.reshape(-1, 4), u_chunk, x0_chunk), False
+        return _ode(p, u_chunk, x0_chunk, dt, rtol=rtol, atol=atol, max_steps=max_steps,
+                    coulomb_smoothing=coulomb_smoothing)
+
+    chunk = _ODE_CHUNK if method == "ode" else flat
+    if flat <= chunk:
+        x, solver_failed = run(p_flat, u_flat, x0_flat)
     else:
-        x, solver_failed = _ode(p_flat, u_flat, x0_flat, dt, rtol=rtol, atol=atol,
-                                max_steps=max_steps, coulomb_smoothing=coulomb_smoothing)
+        n_chunks = -(-flat // chunk)
+
+        def split(leaf):
+            if jnp.ndim(leaf) == 0:
+                return leaf
+            pad = [(0, n_chunks * chunk - flat)] + [(0, 0)] * (leaf.ndim - 1)
+            return jnp.pad(leaf, pad, mode="edge").reshape((n_chunks, chunk) + leaf.shape[1:])
+
+        p_mapped, p_fixed = eqx.partition(jax.tree.map(split, p_flat),
+                                          lambda leaf: jnp.ndim(leaf) > 0)
+
+        def run_chunk(args):
+            mapped, u_chunk, x0_chunk = args
+            return run(eqx.combine(mapped, p_fixed), u_chunk, x0_chunk)
+
+        x, failures = jax.lax.map(run_chunk, (p_mapped, split(u_flat), split(x0_flat)))
+        x = x.reshape((n_chunks * chunk,) + x.shape[2:])[:flat]
+        solver_failed = jnp.any(failures)
     # Both recursions carry a non-finite state forward, so the last state tells.
     status = jnp.where(solver_failed, _SOLVER_FAILED,
                        jnp.where(jnp.all(jnp.isfinite(x[:, -1])), _OK, _NON_FINITE))

@@ -323,3 +323,28 @@ def test_solver_step_limit_is_reported():
 def test_bad_arguments(kwargs, fragment):
     with pytest.raises(ValueError, match=fragment):
         sysid.simulate(Q, np.zeros(10), **kwargs)
+
+
+def test_big_ode_batches_run_in_chunks_and_equal_single_runs(monkeypatch):
+    import importlib
+
+    simulate_module = importlib.import_module("sysid.simulate")
+    monkeypatch.setattr(simulate_module, "_ODE_CHUNK", 2)
+    simulate_module._simulate._clear_cache()
+    ks = np.array([1.3, 1.5, 1.7, 1.9, 2.1])  # 5 trajectories: 3 chunks, the last padded
+    u = np.stack([_ramp_input(120, seed=s) for s in range(5)])
+    batched = sysid.simulate(V.replace(Ks=ks), u, dt=DT, x0=[0, 0.3, 0, 0], method="ode")
+    simulate_module._simulate._clear_cache()
+    for i in range(5):
+        single = sysid.simulate(V.replace(Ks=ks[i]), u[i], dt=DT, x0=[0, 0.3, 0, 0],
+                                method="ode")
+        np.testing.assert_allclose(batched.x[i], single.x, rtol=0, atol=1e-8)
+
+
+def test_ode_accuracy_when_single_steps_are_rejected():
+    """Coulomb friction makes one step per sample too coarse: the adaptive pass takes over."""
+    p = Q.replace(Tc=0.01)
+    u = np.sign(np.sin(2 * np.pi * 0.5 * np.arange(2000) * DT))
+    default = sysid.simulate(p, u, dt=DT, method="ode")
+    tight = sysid.simulate(p, u, dt=DT, method="ode", rtol=1e-12, atol=1e-14)
+    assert np.max(np.abs(np.asarray(default.x - tight.x)[:, :2])) < 1e-6
