@@ -17,7 +17,6 @@ from .model import linear_model as linear_model
 from .model import linearize as linearize
 from .model import modes as modes
 from .model import motor_gains as motor_gains
-from .model import state_rates as state_rates
 from .model import static_equilibrium as static_equilibrium
 from .model import vector_field as vector_field
 from .params import NAMED_SETS as NAMED_SETS

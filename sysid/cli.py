@@ -81,8 +81,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--method", choices=METHODS, default="zoh",
                      help="zoh: exact ZOH of the linear model; ode: nonlinear model (diffrax)")
     sim.add_argument("--x0", metavar="TH,AL,THD,ALD",
-                     help="initial state in rad and rad/s (default 0; write --x0=-0.1,0,0,0 "
-                     "when the first value is negative)")
+                     help="initial state in rad and rad/s (default 0)")
     sim.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV file")
     sim.add_argument("--plot", metavar="FILE.png", help="also write a PNG figure")
     sim.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -93,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the ``sysid`` command with ``argv`` (default ``sys.argv[1:]``); returns the status."""
     jax.config.update("jax_enable_x64", True)
     parser = _build_parser()
+    argv = _join_negative_values(sys.argv[1:] if argv is None else list(argv))
     try:
         args, unknown = parser.parse_known_args(argv)
         if unknown:
@@ -108,6 +108,24 @@ def main(argv: list[str] | None = None) -> int:
     except CommandError as err:
         _report(args.prog, str(err))
         return err.status
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--x0 -0.1,0,0,0`` → ``--x0=-0.1,0,0,0``: argparse would read the value as an option."""
+    joined: list[str] = []
+    tokens = iter(argv)
+    for token in tokens:
+        if token == "--x0":
+            value = next(tokens, None)
+            if value is not None and value.startswith("-") and value[1:2] in "0123456789.":
+                joined.append(f"--x0={value}")
+                continue
+            joined.append(token)
+            if value is not None:
+                joined.append(value)
+            continue
+        joined.append(token)
+    return joined
 
 
 def _report(prog: str, message: str) -> None:

@@ -13,6 +13,8 @@ All functions are pure and broadcast over leading batch axes of the parameter fi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -47,26 +49,56 @@ def vector_field(
 ) -> Array:
     """dx/dt, shape (..., 4), at state ``x`` (..., 4) and voltage ``u`` (...) [V]."""
     x = jnp.asarray(x)
-    rates = state_rates(params, *(x[..., i] for i in range(4)), u,
+    rates = state_rates(rate_coefficients(params), *(x[..., i] for i in range(4)), u,
                         coulomb_smoothing=coulomb_smoothing)
     return jnp.stack(jnp.broadcast_arrays(*rates), -1)
 
 
+class RateCoefficients(NamedTuple):
+    """The eight combinations of parameters the equations of motion use (SI, per inertia).
+
+    θ̈ = hub_stiffness·α + hub_joint_damping·α̇ − hub_damping·θ̇ − hub_friction·tanh(θ̇/ε)
+        + hub_voltage_gain·V;  θ̈ + α̈ = −tip_stiffness·α − tip_damping·α̇ − tip_gravity·sin(θ+α).
+    Computing them once per simulation keeps divisions and parameter cotangents out of the
+    per-step work.
+    """
+
+    hub_stiffness: Array
+    hub_joint_damping: Array
+    hub_damping: Array
+    hub_friction: Array
+    hub_voltage_gain: Array
+    tip_stiffness: Array
+    tip_damping: Array
+    tip_gravity: Array
+
+
+def rate_coefficients(params: Params) -> RateCoefficients:
+    """The :class:`RateCoefficients` of a parameter set (broadcast over its batch axes)."""
+    p = params
+    b_v, b_emf = motor_gains(p)
+    jh, jl = jnp.asarray(p.Jh), jnp.asarray(p.Jl)
+    return RateCoefficients(
+        hub_stiffness=p.Ks / jh, hub_joint_damping=p.Bl / jh, hub_damping=(p.Beq + b_emf) / jh,
+        hub_friction=p.Tc / jh, hub_voltage_gain=b_v / jh, tip_stiffness=p.Ks / jl,
+        tip_damping=p.Bl / jl, tip_gravity=p.m * p.g * p.h / jl,
+    )
+
+
 def state_rates(
-    params: Params, theta, alpha, theta_dot, alpha_dot, u, *,
+    c: RateCoefficients, theta, alpha, theta_dot, alpha_dot, u, *,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
 ) -> tuple[Array, Array, Array, Array]:
     """The four components of dx/dt from the four state components (any broadcast shapes).
 
     The component form of :func:`vector_field`, for callers that keep the batch on the minor
-    axis (the nonlinear simulator).
+    axis and the coefficients outside their time loop (the nonlinear simulator).
     """
-    p = params
-    b_v, b_emf = motor_gains(p)
-    torque = b_v * u - b_emf * theta_dot
-    coulomb = p.Tc * jnp.tanh(theta_dot / coulomb_smoothing)
-    hub_acc = (p.Ks * alpha + p.Bl * alpha_dot - p.Beq * theta_dot - coulomb + torque) / p.Jh
-    tip_acc = (-p.Ks * alpha - p.Bl * alpha_dot - p.m * p.g * p.h * jnp.sin(theta + alpha)) / p.Jl
+    hub_acc = (c.hub_stiffness * alpha + c.hub_joint_damping * alpha_dot
+               - c.hub_damping * theta_dot + c.hub_voltage_gain * u
+               - c.hub_friction * jnp.tanh(theta_dot / coulomb_smoothing))
+    tip_acc = (-c.tip_stiffness * alpha - c.tip_damping * alpha_dot
+               - c.tip_gravity * jnp.sin(theta + alpha))
     return theta_dot, alpha_dot, hub_acc, tip_acc - hub_acc
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from .model import COULOMB_SMOOTHING, linear_model, state_rates
+from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
 from .params import Params
 
 METHODS = ("zoh", "ode")
@@ -156,9 +156,11 @@ def _ode(
     forward pass and its gradient free of per-sample loop overhead.
     """
 
+    coefficients = rate_coefficients(params)
+
     def rates(t, y, u_k):
         return jnp.stack(jnp.broadcast_arrays(*state_rates(
-            params, y[0], y[1], y[2], y[3], u_k, coulomb_smoothing=coulomb_smoothing)))
+            coefficients, y[0], y[1], y[2], y[3], u_k, coulomb_smoothing=coulomb_smoothing)))
 
     def worst_rms(error):
         return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=0)))

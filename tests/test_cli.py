@@ -105,7 +105,7 @@ def test_json_params_x0_and_file_input(tmp_path, capsys):
         writer.writerows([k * DT, repr(v), "x"] for k, v in enumerate(u.tolist()))
     out = tmp_path / "file.csv"
     run_ok(capsys, ["simulate", "--params", str(tmp_path / "p.json"), "--input",
-                    f"file:{tmp_path / 'u.csv'}", *RECORD, "--x0=-0.1,0.05,0,1",
+                    f"file:{tmp_path / 'u.csv'}", *RECORD, "--x0", "-0.1,0.05,0,1",
                     "--out", str(out)])
     _, table = read_output(out)
     np.testing.assert_array_equal(table[:, 1], u)

@@ -28,7 +28,8 @@ def test_plot_trajectory_rejects_a_batch(tmp_path):
     assert not (tmp_path / "batch.png").exists()
 
 
-def test_core_and_cli_import_without_matplotlib():
-    code = ("import sys, sysid, sysid.signals, sysid.cli; "
-            "assert not any(m.startswith('matplotlib') for m in sys.modules), 'matplotlib'")
+def test_core_and_cli_import_without_matplotlib_or_global_side_effects():
+    code = ("import sys, jax, sysid, sysid.signals, sysid.cli; "
+            "assert not any(m.startswith('matplotlib') for m in sys.modules), 'matplotlib'; "
+            "assert not jax.config.jax_enable_x64, 'import sysid enabled float64'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
