@@ -174,7 +174,8 @@ def _ode(
         state = solver.init(term, 0.0, dt, y, u_k)
         y1, y_error, _, _, _ = solver.step(term, 0.0, dt, y, u_k, state, made_jump=False)
         scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
-        return y1, (y.T, worst_rms(y_error / scale))  # rows (B, 4): a cheap final transpose
+        error = jax.lax.stop_gradient(worst_rms(y_error / scale))  # a test, not an output
+        return y1, (y.T, error)  # rows (B, 4): a cheap final transpose
 
     @jax.checkpoint
     def adaptive_sample(carry, u_k):
