@@ -149,11 +149,11 @@ def _ode(
     Parameter leaves have shape () or (B,). The batch is integrated as one system with the
     state as (4, B), so every operation is vectorised over the batch; steps are shared and
     the error norm is the worst trajectory's RMS error, so each trajectory meets the
-    tolerances on its own. The record is first run with one Tsit5 step per sample; when every
-    step's embedded error estimate meets rtol/atol (the test an adaptive controller applies
-    to a first step of dt) that is the answer, otherwise the whole record is solved again
-    with an adaptive ``diffeqsolve`` per sample. The straight-line first pass keeps the
-    forward pass and its gradient free of per-sample loop overhead.
+    tolerances on its own. The record is first run with one Tsit5 step per sample (diffrax's
+    tableau, unrolled); when every step's embedded error estimate meets rtol/atol (the test
+    an adaptive controller applies to a first step of dt) that is the answer, otherwise the
+    whole record is solved again with an adaptive ``diffeqsolve`` per sample. The
+    straight-line first pass keeps the forward pass and its gradient free of loop overhead.
     """
 
     coefficients = rate_coefficients(params)
@@ -169,10 +169,20 @@ def _ode(
     solver = diffrax.Tsit5()
     controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
 
+    tableau = diffrax.Tsit5.tableau
+
+    def combine(y, weights, ks):
+        terms = [float(w) * k for w, k in zip(weights, ks, strict=False) if w != 0]
+        return y + dt * sum(terms[1:], terms[0])
+
     @jax.checkpoint
     def one_step(y, u_k):
-        state = solver.init(term, 0.0, dt, y, u_k)
-        y1, y_error, _, _, _ = solver.step(term, 0.0, dt, y, u_k, state, made_jump=False)
+        # diffrax's Tsit5 tableau, unrolled: its stage loop costs more than the stages here
+        ks = [rates(0.0, y, u_k)]
+        for row in tableau.a_lower:
+            ks.append(rates(0.0, combine(y, row, ks), u_k))
+        y1 = combine(y, tableau.b_sol, ks)
+        y_error = combine(jnp.zeros_like(y), tableau.b_error, ks)
         scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
         error = jax.lax.stop_gradient(worst_rms(y_error / scale))  # a test, not an output
         return y1, (y.T, error)  # rows (B, 4): a cheap final transpose

@@ -348,3 +348,19 @@ def test_ode_accuracy_when_single_steps_are_rejected():
     default = sysid.simulate(p, u, dt=DT, method="ode")
     tight = sysid.simulate(p, u, dt=DT, method="ode", rtol=1e-12, atol=1e-14)
     assert np.max(np.abs(np.asarray(default.x - tight.x)[:, :2])) < 1e-6
+
+
+def test_one_step_pass_is_exactly_diffrax_tsit5():
+    """The unrolled first pass equals diffrax's own Tsit5 step of dt in each sample."""
+    import diffrax
+
+    u = _ramp_input(60, seed=4)
+    x0 = jnp.array([0.1, 0.4, -0.2, 0.3])
+    ours = sysid.simulate(V, u, dt=DT, x0=x0, method="ode")
+    term = diffrax.ODETerm(lambda t, y, v: sysid.vector_field(V, y, v))
+    x, expected = x0, []
+    for u_k in u:
+        expected.append(x)
+        x = diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, DT, DT, x, args=u_k,
+                                stepsize_controller=diffrax.ConstantStepSize()).ys[-1]
+    np.testing.assert_allclose(ours.x, np.array(expected), rtol=0, atol=1e-13)
