@@ -6,6 +6,10 @@ does this itself).
 """
 
 from . import signals as signals
+from .metrics import WhitenessTest as WhitenessTest
+from .metrics import fit_percent as fit_percent
+from .metrics import rmse as rmse
+from .metrics import whiteness as whiteness
 from .model import COULOMB_SMOOTHING as COULOMB_SMOOTHING
 from .model import OUTPUT_NAMES as OUTPUT_NAMES
 from .model import STATE_NAMES as STATE_NAMES
