@@ -142,7 +142,7 @@ def _zoh(ad: Array, bd: Array, u: Array, x0: Array) -> Array:
 
 def _ode(
     params: Params, u: Array, x0: Array, dt: Array, *, rtol: float, atol: float,
-    max_steps: int, coulomb_smoothing: float,
+    max_steps: int, coulomb_smoothing: float, autodiff: str,
 ) -> Array:
     """States (B, N, 4) of the nonlinear model, and whether the solver failed in any sample.
 
@@ -167,6 +167,8 @@ def _ode(
 
     term = diffrax.ODETerm(rates)
     solver = diffrax.Tsit5()
+    adjoint = (diffrax.ForwardMode() if autodiff == "forward"
+               else diffrax.RecursiveCheckpointAdjoint(checkpoints=4))
     controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
 
     tableau = diffrax.Tsit5.tableau
@@ -193,6 +195,7 @@ def _ode(
         sol = diffrax.diffeqsolve(
             term, solver, 0.0, dt, dt, y, args=u_k, stepsize_controller=controller,
             saveat=diffrax.SaveAt(t1=True), max_steps=max_steps, throw=False,
+            adjoint=adjoint,
         )
         return (sol.ys[-1], failed | (sol.result != diffrax.RESULTS.successful)), y.T
 
@@ -213,9 +216,11 @@ cache (about 1.2× faster at B = 8192 on a 2-core CPU; ``"zoh"`` gains nothing f
 
 
 @functools.partial(
-    jax.jit, static_argnames=("method", "rtol", "atol", "max_steps", "coulomb_smoothing")
+    jax.jit,
+    static_argnames=("method", "rtol", "atol", "max_steps", "coulomb_smoothing", "autodiff"),
 )
-def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoothing):
+def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoothing,
+              autodiff):
     """(t (N,), x (batch..., N, 4)); parameter leaves are cast to the dtype of ``u``."""
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf, u.dtype), params)
     x0 = x0.astype(u.dtype)
@@ -238,7 +243,7 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
             ad, bd = discretize(p, dt)
             return _zoh(ad.reshape(-1, 4, 4), bd.reshape(-1, 4), u_chunk, x0_chunk), False
         return _ode(p, u_chunk, x0_chunk, dt, rtol=rtol, atol=atol, max_steps=max_steps,
-                    coulomb_smoothing=coulomb_smoothing)
+                    coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
 
     chunk = _ODE_CHUNK if method == "ode" else flat
     if flat <= chunk:
@@ -295,6 +300,7 @@ def simulate(
     atol: float = 1e-9,
     max_steps: int = 256,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
+    autodiff: str = "reverse",
 ) -> Trajectory:
     """Simulate voltage records ``u`` (..., N) [V] sampled at ``dt`` [s] from ``x0`` (..., 4).
 
@@ -304,11 +310,15 @@ def simulate(
     ``"ode"`` (the nonlinear model, adaptive Tsit5 with tolerances ``rtol``/``atol``,
     restarted at each sample, at most ``max_steps`` steps per sample). Jitted: a call with
     new values of the same shapes does not recompile. Differentiable in ``params``, ``u`` and
-    ``x0``. Raises :class:`SimulationError` if the solver fails or a state becomes
-    non-finite (inside a caller's ``jit``, an ``equinox`` runtime error with the same text).
+    ``x0``: for ``"ode"``, ``autodiff="reverse"`` (``jax.grad``, ``jax.vjp``) or
+    ``"forward"`` (``jax.jacfwd``, ``jax.jvp``), the mode the adaptive pass supports.
+    Raises :class:`SimulationError` if the solver fails or a state becomes non-finite
+    (inside a caller's ``jit``, an ``equinox`` runtime error with the same text).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if autodiff not in ("reverse", "forward"):
+        raise ValueError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}")
     if isinstance(dt, int | float | np.floating) and not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     u = jnp.asarray(u)
@@ -322,8 +332,9 @@ def simulate(
         x0 = np.asarray(x0, u.dtype)
     if x0.shape[-1:] != (4,):
         raise ValueError(f"x0 must have shape (..., 4), got {x0.shape}")
-    t, x, status = _simulate(params, u, x0, dt, method=method, rtol=rtol, atol=atol,
-                             max_steps=max_steps, coulomb_smoothing=coulomb_smoothing)
+    t, x, status = simulate_with_status(params, u, x0=x0, dt=dt, method=method, rtol=rtol,
+                                        atol=atol, max_steps=max_steps,
+                                        coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
     if isinstance(status, jax.core.Tracer):  # inside the caller's jit/grad: fail at run time
         x = eqx.error_if(x, status == _NON_FINITE, _failure_message(_NON_FINITE, max_steps))
         x = eqx.error_if(x, status == _SOLVER_FAILED, _failure_message(_SOLVER_FAILED, max_steps))
@@ -332,6 +343,17 @@ def simulate(
     if u.shape != x.shape[:-1]:
         u = jnp.broadcast_to(u, x.shape[:-1])
     return Trajectory(t=t, u=u, x=x)
+
+
+def simulate_with_status(params, u, *, x0, dt, method="zoh", rtol=1e-7, atol=1e-9,
+                         max_steps=256, coulomb_smoothing=COULOMB_SMOOTHING,
+                         autodiff="reverse"):
+    """:func:`simulate` without the failure check: ``(t, x, status)``, status 0 when it went
+    well (for callers that handle failures themselves inside their own ``jit``, like the fit).
+    ``u`` and ``x0`` must already be float arrays of one dtype."""
+    return _simulate(params, u, x0, dt, method=method, rtol=rtol, atol=atol,
+                     max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
+                     autodiff=autodiff)
 
 
 def shard_batch(tree, *, devices=None):

@@ -364,3 +364,17 @@ def test_one_step_pass_is_exactly_diffrax_tsit5():
         x = diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, DT, DT, x, args=u_k,
                                 stepsize_controller=diffrax.ConstantStepSize()).ys[-1]
     np.testing.assert_allclose(ours.x, np.array(expected), rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("params", [V, Q.replace(Tc=0.01)], ids=["one-step", "adaptive"])
+def test_ode_forward_mode_jacobian_matches_finite_differences(params):
+    """jacfwd works through both ode passes (the fit's Jacobian needs it)."""
+    u = np.sign(np.sin(2 * np.pi * 2.0 * np.arange(200) * DT))
+
+    def states(ks):
+        return sysid.simulate(params.replace(Ks=ks), u, dt=DT, method="ode",
+                              autodiff="forward").x
+
+    jac = jax.jacfwd(states)(1.5)
+    fd = (states(1.5 + 1e-6) - states(1.5 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(jac, fd, rtol=1e-4, atol=1e-7)
