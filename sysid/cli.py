@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import math
 import os
 import sys
@@ -23,7 +24,7 @@ import numpy as np
 
 import sysid
 
-from . import signals
+from . import data, signals
 from .params import ParamsError, validate
 from .simulate import METHODS, Trajectory
 
@@ -67,25 +68,57 @@ def _build_parser() -> argparse.ArgumentParser:
         "state at t_k.",
     )
     sim.set_defaults(handler=_simulate, prog=sim.prog)
-    sim.add_argument("--params", required=True, metavar="SET|PATH.json",
-                     help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
-    sim.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
-    sim.add_argument("--input", required=True, metavar="SPEC",
-                     help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
-                     "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
-                     "sample); A in V")
-    sim.add_argument("--duration", required=True, type=float, metavar="S",
-                     help="record length in s: N = round(duration/dt) samples")
-    sim.add_argument("--dt", required=True, type=float, metavar="S", help="sample time in s")
+    _add_model_arguments(sim)
     sim.add_argument("--method", choices=METHODS, default="zoh",
                      help="zoh: exact ZOH of the linear model; ode: nonlinear model (diffrax)")
-    sim.add_argument("--x0", metavar="TH,AL,THD,ALD",
-                     help="initial state in rad and rad/s (default 0)")
     sim.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV file")
     sim.add_argument("--plot", metavar="FILE.png", help="also write a PNG figure")
     sim.add_argument("--force", action="store_true", help="overwrite existing output files")
+
+    syn = commands.add_parser(
+        "synth", help="simulate a log as a DAQ would record it (noise, quantisation, limits)",
+        description="Simulate a logged experiment: the commanded voltage is saturated to "
+        "+-SATURATE V (what the plant gets and what is logged as u), the plant sees it DELAY "
+        "samples late, and the angles get N(0, NOISE^2) rad sensor noise, then are rounded to "
+        "whole encoder counts. Writes t,u,theta,alpha (SI) as CSV and a JSON sidecar "
+        "FILE.csv.json with the true parameters and these settings.",
+    )
+    syn.set_defaults(handler=_synth, prog=syn.prog)
+    _add_model_arguments(syn)
+    syn.add_argument("--method", choices=METHODS, default="ode",
+                     help="ode (default): the nonlinear model (diffrax), as a real rig behaves; "
+                     "zoh: exact ZOH of the linear model")
+    syn.add_argument("--noise", type=float, default=0.0, metavar="RAD",
+                     help="standard deviation of the sensor noise on theta and alpha (default 0)")
+    syn.add_argument("--quantize", type=int, metavar="COUNTS_PER_REV",
+                     help="round theta and alpha to whole encoder counts, e.g. 4096")
+    syn.add_argument("--saturate", type=float, metavar="VOLTS",
+                     help="clip the commanded voltage to +-VOLTS (DAC or amplifier limit)")
+    syn.add_argument("--delay", type=int, default=0, metavar="SAMPLES",
+                     help="input delay in samples: the plant sees u_(k-DELAY), zero before")
+    syn.add_argument("--seed", type=int, default=0, metavar="N",
+                     help="seed of the noise generator (numpy default_rng, default 0)")
+    syn.add_argument("--out", required=True, metavar="FILE.csv",
+                     help="output CSV file (the sidecar is FILE.csv.json)")
+    syn.add_argument("--force", action="store_true", help="overwrite existing output files")
     return parser
+
+
+def _add_model_arguments(command: argparse.ArgumentParser) -> None:
+    """The options ``simulate`` and ``synth`` share: parameters, input, record, x0."""
+    command.add_argument("--params", required=True, metavar="SET|PATH.json",
+                         help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
+    command.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                         help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+    command.add_argument("--input", required=True, metavar="SPEC",
+                         help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
+                         "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
+                         "sample); A in V")
+    command.add_argument("--duration", required=True, type=float, metavar="S",
+                         help="record length in s: N = round(duration/dt) samples")
+    command.add_argument("--dt", required=True, type=float, metavar="S", help="sample time in s")
+    command.add_argument("--x0", metavar="TH,AL,THD,ALD",
+                         help="initial state in rad and rad/s (default 0)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,15 +143,20 @@ def main(argv: list[str] | None = None) -> int:
         return err.status
 
 
+_NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt")
+
+
 def _join_negative_values(argv: list[str]) -> list[str]:
-    """``--x0 -0.1,0,0,0`` → ``--x0=-0.1,0,0,0``: argparse would read the value as an option."""
+    """``--x0 -0.1,0,0,0`` → ``--x0=-0.1,0,0,0``: argparse would read the value as an option
+    (it only knows plain negatives like ``-1`` and ``-0.5``, not ``-1e-3``), and a one-line
+    range error is clearer than "expected one argument"."""
     joined: list[str] = []
     tokens = iter(argv)
     for token in tokens:
-        if token == "--x0":
+        if token in _NUMERIC_OPTIONS:
             value = next(tokens, None)
             if value is not None and value.startswith("-") and value[1:2] in "0123456789.":
-                joined.append(f"--x0={value}")
+                joined.append(f"{token}={value}")
                 continue
             joined.append(token)
             if value is not None:
@@ -156,6 +194,83 @@ def _simulate(args: argparse.Namespace) -> int:
         written += f" and a plot to {args.plot}"
     print(f"{written} ({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
     return 0
+
+
+# --- synth -----------------------------------------------------------------------------------
+
+
+def _synth(args: argparse.Namespace) -> int:
+    n, dt = _record_length(args.duration, args.dt)
+    _check_sensor_options(args, n)
+    x0 = _initial_state(args.x0)
+    params, label = _parameters(args.params, args.set)
+    out = _output_path(args.out, "--out", force=args.force)
+    sidecar = data.sidecar_path(out)
+    _output_path(str(sidecar), "--out (sidecar)", force=args.force)
+    commanded = _voltage(args.input, n, dt)
+
+    log = synthesize(params, commanded, dt=dt, x0=x0, method=args.method, noise=args.noise,
+                     quantize=args.quantize, saturate=args.saturate, delay=args.delay,
+                     seed=args.seed)
+    log = dataclasses.replace(log, metadata={"sidecar": {
+        "params": params.to_dict(), "source": "sysid synth", "sysid_version": sysid.__version__,
+        "params_label": label, "input": args.input, "duration": args.duration, "dt": dt,
+        "method": args.method, "x0": [0.0] * 4 if x0 is None else x0.tolist(),
+        "noise": args.noise, "quantize": args.quantize, "saturate": args.saturate,
+        "delay": args.delay, "seed": args.seed,
+    }})
+    try:
+        data.save_experiment(log, out, overwrite=args.force)
+    except FileExistsError as err:  # appeared since the checks above
+        raise CommandError(f"--out {args.out}: {err}") from None
+    except OSError as err:
+        raise CommandError(f"cannot write {args.out} ({err.strerror})", status=1) from None
+    print(f"wrote {n} rows to {args.out} and its sidecar {sidecar.name} "
+          f"({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
+    return 0
+
+
+def _check_sensor_options(args: argparse.Namespace, n: int) -> None:
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise CommandError(f"--noise must be a finite number of rad >= 0, got {args.noise:g}")
+    if args.quantize is not None and args.quantize < 1:
+        raise CommandError(f"--quantize must be a whole number of counts per revolution >= 1, "
+                           f"got {args.quantize}")
+    if args.saturate is not None and not (math.isfinite(args.saturate) and args.saturate > 0):
+        raise CommandError(f"--saturate must be a positive, finite number of volts, "
+                           f"got {args.saturate:g}")
+    if not 0 <= args.delay < n:
+        raise CommandError(f"--delay must be a whole number of samples >= 0 and shorter than "
+                           f"the record (N = {n}), got {args.delay}")
+    if args.seed < 0:
+        raise CommandError(f"--seed must be an integer >= 0, got {args.seed}")
+
+
+def synthesize(params: sysid.Params, commanded: np.ndarray, *, dt: float,
+               x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
+               quantize: int | None = None, saturate: float | None = None, delay: int = 0,
+               seed: int = 0) -> data.Experiment:
+    """The log a DAQ would record when ``commanded`` (N,) [V] drives the plant.
+
+    The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
+    plant sees it ``delay`` samples late (zeros first); N(0, ``noise``²) rad noise from
+    ``numpy.random.default_rng(seed)`` is added to θ and α (θ's N draws, then α's), which are
+    then rounded to the nearest of ``quantize`` counts per revolution. Status-1
+    :class:`CommandError` if the simulation fails.
+    """
+    u = np.asarray(commanded, dtype=float)
+    if saturate is not None:
+        u = np.clip(u, -saturate, saturate)
+    seen = np.concatenate([np.zeros(delay), u[:u.shape[0] - delay]]) if delay else u
+    x = _run(params, seen, dt=dt, x0=x0, method=method)
+    angles = x[:, :2].T.copy()  # (2, N): theta, alpha
+    if noise > 0:
+        angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
+    if quantize is not None:
+        count = 2.0 * np.pi / quantize
+        angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
+    t = dt * np.arange(u.shape[0])
+    return data.Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)
 
 
 def _record_length(duration: float, dt: float) -> tuple[int, float]:

@@ -1,0 +1,390 @@
+"""Logged experiments: the :class:`Experiment` record, and reading and writing its files.
+
+An experiment is what a DAQ writes (MODEL.md §1): uniformly sampled times t_k, the voltage
+u_k held on [t_k, t_{k+1}) and the measured angles θ (hub) and α (deflection) at t_k. Files
+are CSV (a header row), NumPy ``.npz`` or MATLAB ``.mat``; a JSON sidecar ``<file>.json``
+beside a log (written by ``sysid synth``: the true parameters and how the log was made) is
+read into ``metadata["sidecar"]``. Every problem in a file raises :class:`DataError` with one
+message naming the file, the column and the (1-based data) row.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SIGNALS: tuple[str, ...] = ("t", "u", "theta", "alpha")
+"""The signals of an experiment, in file order: time [s], voltage [V], hub and deflection
+angles [rad]."""
+
+SIGNAL_UNITS: dict[str, str] = {"t": "s", "u": "V", "theta": "rad", "alpha": "rad"}
+"""Units of the signals of an :class:`Experiment`."""
+
+MIN_SAMPLES = 10
+"""Fewest samples an experiment may have."""
+
+TIME_TOLERANCE = 1e-6
+"""Default largest relative deviation of a time step from the median step (printed-decimal
+rounding of the times stays far below it)."""
+
+ANGLE_UNITS = ("rad", "deg")
+
+
+class DataError(ValueError):
+    """A log file is unreadable or invalid; the message names the file, column and row."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Experiment:
+    """One logged record, N uniformly spaced samples (the arrays are read-only).
+
+    - ``t`` (N,) s — sample times, t_k = t_0 + k·dt.
+    - ``u`` (N,) V — motor voltage applied (held) on [t_k, t_{k+1}).
+    - ``theta`` (N,) rad — measured hub angle at t_k.
+    - ``alpha`` (N,) rad — measured joint deflection at t_k.
+    - ``dt`` s — the sample time, (t_{N-1} − t_0)/(N − 1).
+    - ``metadata`` — where it came from: ``source`` (path), ``format``, ``units`` of the
+      signals here, ``file_units`` of the angles in the file, ``columns`` (our name → the
+      file's), and ``sidecar`` (the JSON sidecar's content) when there is one.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    theta: np.ndarray
+    alpha: np.ndarray
+    dt: float
+    metadata: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in SIGNALS:
+            array = np.array(getattr(self, name), dtype=float)  # a private, read-only copy
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+        shapes = {name: getattr(self, name).shape for name in SIGNALS}
+        if len(set(shapes.values())) != 1 or len(shapes["t"]) != 1:
+            raise ValueError(f"t, u, theta and alpha must be 1-D of one length, got {shapes}")
+        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "metadata", dict(self.metadata))
+
+    @property
+    def n(self) -> int:
+        """Number of samples N."""
+        return self.t.shape[0]
+
+    @property
+    def tip(self) -> np.ndarray:
+        """Tip angle θ + α [rad], shape (N,)."""
+        return self.theta + self.alpha
+
+
+# --- column mappings -------------------------------------------------------------------------
+
+
+def parse_columns(text: str) -> dict[str, str]:
+    """``"t=time,u=Vm,theta=hub,alpha=defl"`` → ``{"t": "time", ...}`` (any subset of names)."""
+    mapping: dict[str, str] = {}
+    for item in text.split(","):
+        ours, sep, theirs = (part.strip() for part in item.partition("="))
+        if not sep or not ours or not theirs:
+            raise DataError(f"columns {text!r}: expected NAME=COLUMN[,NAME=COLUMN], got {item!r}")
+        if ours not in SIGNALS:
+            raise DataError(f"columns {text!r}: unknown signal {ours!r} "
+                            f"(signals: {', '.join(SIGNALS)})")
+        if ours in mapping:
+            raise DataError(f"columns {text!r}: signal {ours!r} is mapped twice")
+        mapping[ours] = theirs
+    return mapping
+
+
+def _column_names(columns: Mapping[str, str] | str | None) -> dict[str, str]:
+    """Our signal name → the file's column name, defaults filled in."""
+    if columns is None:
+        return {name: name for name in SIGNALS}
+    given = parse_columns(columns) if isinstance(columns, str) else dict(columns)
+    unknown = sorted(set(given) - set(SIGNALS))
+    if unknown:
+        raise DataError(f"columns: unknown signal {unknown[0]!r} (signals: {', '.join(SIGNALS)})")
+    return {name: str(given.get(name, name)) for name in SIGNALS}
+
+
+# --- loading ---------------------------------------------------------------------------------
+
+
+def load_experiment(
+    path: str | os.PathLike,
+    *,
+    columns: Mapping[str, str] | str | None = None,
+    units: str = "rad",
+    time_tolerance: float = TIME_TOLERANCE,
+) -> Experiment:
+    """Read a log: ``.csv`` (header row), ``.npz`` (named arrays) or ``.mat`` (variables).
+
+    ``columns`` maps our names t, u, theta, alpha to the file's column, array or variable
+    names (a mapping or ``"t=time,u=Vm,..."``; unmapped names are looked up as they are).
+    ``units`` is the angle unit in the file, ``"rad"`` or ``"deg"`` (converted to rad).
+    Times must increase with relative step deviation from the median step at most
+    ``time_tolerance``. Raises :class:`DataError`.
+    """
+    path = Path(path)
+    if units not in ANGLE_UNITS:
+        raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}")
+    if not (math.isfinite(time_tolerance) and time_tolerance >= 0):
+        raise DataError(f"{path}: time_tolerance must be a finite number >= 0, "
+                        f"got {time_tolerance!r}")
+    names = _column_names(columns)
+    readers = {".csv": _read_csv, ".npz": _read_npz, ".mat": _read_mat}
+    suffix = path.suffix.lower()
+    if suffix not in readers:
+        raise DataError(f"{path}: unknown file type {path.suffix!r} (expected .csv, .npz or .mat)")
+    if path.is_dir():
+        raise DataError(f"{path}: is a folder, not a file")
+    if not path.exists():
+        raise DataError(f"{path}: file not found")
+    signals = readers[suffix](path, names)
+    if units == "deg":
+        signals["theta"] = np.deg2rad(signals["theta"])
+        signals["alpha"] = np.deg2rad(signals["alpha"])
+    dt = _check_time(signals["t"], path, names["t"], time_tolerance)
+    metadata: dict[str, Any] = {
+        "source": str(path), "format": suffix[1:], "units": dict(SIGNAL_UNITS),
+        "file_units": units, "columns": names,
+    }
+    sidecar = read_sidecar(path)
+    if sidecar is not None:
+        metadata["sidecar"] = sidecar
+    return Experiment(**signals, dt=dt, metadata=metadata)
+
+
+def sidecar_path(path: str | os.PathLike) -> Path:
+    """The JSON sidecar beside a log: ``data.csv`` → ``data.csv.json``."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def read_sidecar(path: str | os.PathLike) -> Any | None:
+    """The content of the log's JSON sidecar, or None when there is none."""
+    side = sidecar_path(path)
+    if not side.is_file():
+        return None
+    try:
+        return json.loads(side.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise DataError(f"{side}: not valid JSON (line {err.lineno}, column {err.colno}: "
+                        f"{err.msg})") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{side}: cannot read the sidecar ({err})") from None
+
+
+def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as stream:
+            reader = csv.reader(stream)
+            for row in reader:
+                if any(cell.strip() for cell in row):  # blank lines carry no sample
+                    rows.append((reader.line_num, row))
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a UTF-8 text (CSV) file") from None
+    except csv.Error as err:
+        raise DataError(f"{path}: not valid CSV near line {reader.line_num} ({err})") from None
+    except OSError as err:
+        raise DataError(f"{path}: cannot read the file ({err.strerror})") from None
+    if not rows:
+        raise DataError(f"{path}: the file is empty (expected a header row naming the columns "
+                        f"{', '.join(names.values())}, then one row per sample)")
+    header = [cell.strip() for cell in rows[0][1]]
+    data = rows[1:]
+    indices: dict[str, tuple[int, str]] = {}
+    for ours, theirs in names.items():
+        label = theirs if theirs == ours else f"{theirs} ({ours})"
+        if header.count(theirs) != 1:
+            problem = "appears more than once" if theirs in header else "is missing"
+            raise DataError(f"{path}: column {label!r} {problem} in the header row "
+                            f"(columns: {', '.join(repr(c) for c in header)})")
+        indices[ours] = header.index(theirs), label
+    _check_count(path, len(data))
+    out = {ours: np.empty(len(data)) for ours in names}
+    for k, (line, row) in enumerate(data):
+        for ours, (index, label) in indices.items():
+            at = f"{path}: row {k + 1} (line {line}), column {label!r}"
+            if len(row) <= index or not row[index].strip():
+                raise DataError(f"{at}: no value")
+            try:
+                value = float(row[index])
+            except ValueError:
+                raise DataError(f"{at}: {row[index]!r} is not a number") from None
+            if not math.isfinite(value):
+                raise DataError(f"{at}: {row[index]!r} is not finite")
+            out[ours][k] = value
+    return out
+
+
+def _read_npz(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {key: archive[key] for key in archive.files}
+    except (ValueError, OSError, EOFError) as err:
+        raise DataError(f"{path}: not a readable .npz archive ({err})") from None
+    return _named_arrays(path, arrays, names, kind="array")
+
+
+def _read_mat(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    import scipy.io
+
+    try:
+        variables = scipy.io.loadmat(path)
+    except (ValueError, OSError, TypeError, NotImplementedError) as err:
+        raise DataError(f"{path}: not a readable MATLAB .mat file ({err})") from None
+    variables = {k: v for k, v in variables.items() if not k.startswith("__")}
+    return _named_arrays(path, variables, names, kind="variable")
+
+
+def _named_arrays(path: Path, arrays: dict[str, Any], names: dict[str, str], *,
+                  kind: str) -> dict[str, np.ndarray]:
+    """Our signals from a file's named arrays: 1-D, or row or column vectors, all finite."""
+    if not arrays:
+        raise DataError(f"{path}: the file is empty (expected {kind}s "
+                        f"{', '.join(names.values())})")
+    out: dict[str, np.ndarray] = {}
+    for ours, theirs in names.items():
+        label = theirs if theirs == ours else f"{theirs} ({ours})"
+        if theirs not in arrays:
+            raise DataError(f"{path}: {kind} {label!r} is missing "
+                            f"({kind}s: {', '.join(repr(k) for k in sorted(arrays))})")
+        raw = np.asarray(arrays[theirs])
+        if raw.ndim > 2 or (raw.ndim == 2 and min(raw.shape) > 1):
+            raise DataError(f"{path}: {kind} {label!r} has shape {raw.shape}; expected a vector")
+        if raw.dtype.kind not in "iuf":
+            raise DataError(f"{path}: {kind} {label!r} is not numeric (dtype {raw.dtype})")
+        values = raw.astype(float).ravel()
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise DataError(f"{path}: row {bad[0] + 1}, {kind} {label!r}: value "
+                            f"{float(values[bad[0]])!r} is not finite")
+        out[ours] = values
+    lengths = {ours: len(values) for ours, values in out.items()}
+    for ours, length in lengths.items():
+        if length != lengths["t"]:
+            raise DataError(f"{path}: {kind} {names[ours]!r} ({ours}) has {length} samples but "
+                            f"{kind} {names['t']!r} (t) has {lengths['t']}")
+    _check_count(path, lengths["t"])
+    return out
+
+
+def _check_count(path: Path, count: int) -> None:
+    if count < MIN_SAMPLES:
+        raise DataError(f"{path}: has {count} samples; at least {MIN_SAMPLES} are needed")
+
+
+def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> float:
+    """The sample time dt [s] of increasing, uniformly spaced times ``t``."""
+    steps = np.diff(t)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        k = bad[0] + 1  # 0-based index of the offending sample
+        raise DataError(f"{path}: row {k + 1}, column {column!r}: time {float(t[k])!r} s is not "
+                        f"after the previous row's {float(t[k - 1])!r} s (times must increase)")
+    median = float(np.median(steps))
+    deviation = np.abs(steps - median) / median
+    worst = int(np.argmax(deviation))
+    if deviation[worst] > tolerance:
+        raise DataError(
+            f"{path}: column {column!r}: time is not uniformly sampled: the step from row "
+            f"{worst + 1} to row {worst + 2} is {float(steps[worst])!r} s against a median step "
+            f"of {median!r} s (relative deviation {deviation[worst]:.3g} > tolerance "
+            f"{tolerance:g}; resample the log, or pass a larger time_tolerance)")
+    return float((t[-1] - t[0]) / (len(t) - 1))
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+
+def save_experiment(experiment: Experiment, path: str | os.PathLike, *,
+                    overwrite: bool = False) -> None:
+    """Write ``experiment`` as CSV ``t,u,theta,alpha`` (SI, full precision), atomically.
+
+    If ``experiment.metadata`` has a ``"sidecar"``, it is written as JSON to ``<path>.json``
+    too. Each file goes to a temporary file in the same folder first and is then renamed, so
+    a failure leaves no partial file. Raises ``FileExistsError`` if a target exists and
+    ``overwrite`` is False.
+    """
+    path = Path(path)
+    sidecar = experiment.metadata.get("sidecar")
+    targets = [path] + ([sidecar_path(path)] if sidecar is not None else [])
+    if not overwrite:
+        for target in targets:
+            if target.exists() or target.is_symlink():
+                raise FileExistsError(f"{target} exists (pass overwrite=True to replace it)")
+    temporaries = [target.with_name(f".{target.name}.tmp-{os.getpid()}") for target in targets]
+    table = np.column_stack([experiment.t, experiment.u, experiment.theta, experiment.alpha])
+    try:
+        with open(temporaries[0], "w", newline="") as stream:
+            stream.write(",".join(SIGNALS) + "\n")
+            # repr of a float is the shortest text that reads back to the same float64
+            stream.writelines(",".join(map(repr, row)) + "\n" for row in table.tolist())
+        if sidecar is not None:
+            temporaries[1].write_text(json.dumps(sidecar, indent=2) + "\n", encoding="utf-8")
+        for tmp, target in zip(temporaries, targets, strict=True):
+            os.replace(tmp, target)
+    finally:
+        for tmp in temporaries:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+
+# --- the real Quanser SRV02 flexible-link logs (../shared/data/real) ------------------------
+
+
+def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
+    """The Leylaz (2020) SRV02 flexible-link record from ``data_vm.mat``, ``data_theta.mat``
+    and ``data_alpha.mat`` in ``folder``.
+
+    The files hold ``data_vm`` [t s, Vm V], ``data_theta`` [t s, theta_ref deg, theta deg]
+    and ``data_alpha`` [t s, alpha deg]; angles are converted to rad. ``metadata`` names the
+    source and holds ``theta_ref`` (N,) rad, the closed loop's reference.
+    """
+    import scipy.io
+
+    folder = Path(folder)
+    tables: dict[str, np.ndarray] = {}
+    for name, width in (("data_vm", 2), ("data_theta", 3), ("data_alpha", 2)):
+        file = folder / f"{name}.mat"
+        if not file.is_file():
+            raise DataError(f"{file}: file not found")
+        try:
+            table = np.asarray(scipy.io.loadmat(file)[name], dtype=float)
+        except KeyError:
+            raise DataError(f"{file}: variable {name!r} is missing") from None
+        except (ValueError, OSError, TypeError) as err:
+            raise DataError(f"{file}: not a readable MATLAB .mat file ({err})") from None
+        if table.ndim != 2 or table.shape[1] != width:
+            raise DataError(f"{file}: variable {name!r} has shape {table.shape}; expected "
+                            f"(N, {width})")
+        tables[name] = table
+    t = tables["data_vm"][:, 0]
+    for name in ("data_theta", "data_alpha"):
+        if tables[name].shape[0] != t.shape[0] or not np.allclose(tables[name][:, 0], t):
+            raise DataError(f"{folder / (name + '.mat')}: its times differ from data_vm.mat's")
+    for name, table in tables.items():
+        bad = np.argwhere(~np.isfinite(table))
+        if bad.size:
+            raise DataError(f"{folder / (name + '.mat')}: row {bad[0, 0] + 1}, column "
+                            f"{bad[0, 1] + 1}: value is not finite")
+    _check_count(folder, t.shape[0])
+    dt = _check_time(t, folder / "data_vm.mat", "t", TIME_TOLERANCE)
+    metadata = {
+        "source": str(folder), "format": "mat", "units": dict(SIGNAL_UNITS), "file_units": "deg",
+        "rig": "Quanser SRV02 + rotary flexible link (Leylaz, Ma, Sun 2020), closed loop",
+        "theta_ref": np.deg2rad(tables["data_theta"][:, 1]),
+    }
+    return Experiment(t=t, u=tables["data_vm"][:, 1], theta=np.deg2rad(tables["data_theta"][:, 2]),
+                      alpha=np.deg2rad(tables["data_alpha"][:, 1]), dt=dt, metadata=metadata)
