@@ -5,7 +5,19 @@ Importing the package changes no global JAX setting. Identification needs float6
 does this itself).
 """
 
+from . import data as data
 from . import signals as signals
+from .data import DataError as DataError
+from .data import Experiment as Experiment
+from .data import load_experiment as load_experiment
+from .data import load_quanser_flexlink as load_quanser_flexlink
+from .data import parse_columns as parse_columns
+from .data import save_experiment as save_experiment
+from .identify import DEFAULT_FREE as DEFAULT_FREE
+from .identify import FitError as FitError
+from .identify import FitResult as FitResult
+from .identify import Identifiability as Identifiability
+from .identify import fit as fit
 from .metrics import WhitenessTest as WhitenessTest
 from .metrics import fit_percent as fit_percent
 from .metrics import rmse as rmse
