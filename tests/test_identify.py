@@ -90,3 +90,14 @@ def test_bad_starts_and_arguments():
         fit(record, Q, free=("Bl",))
     with pytest.raises(FitError, match="cannot be simulated"):
         fit(record, Q.replace(Ks=-5e3, Jh=1e-6), free=("Jl",))
+
+
+def test_fit_of_the_shipped_prbs_log_recovers_its_sidecar_truth():
+    from pathlib import Path
+
+    log = sysid.load_experiment(Path(__file__).parents[1] / "data" / "quanser2010_prbs.csv")
+    truth = log.metadata["sidecar"]["params"]
+    start = Q.replace(Ks=0.6 * Q.Ks, Jl=1.7 * Q.Jl, Km=1.5 * Q.Km, Kt=0.7 * Q.Kt)
+    result = fit(log, start)  # the log was made on the nonlinear model; the fit is linear
+    for name in ("Ks", "Jl", "Km", "Kt"):
+        assert abs(getattr(result.params, name) / truth[name] - 1) < 0.01, name
