@@ -5,8 +5,9 @@ optionally, each record's initial state, from one or several records sharing the
 parameters. It minimises the per-channel normalised output error of θ and α: a short optax
 Adam warm start, then Levenberg–Marquardt on the exact Jacobian (forward-mode autodiff
 through the simulator), stopping on convergence. The covariance is the Gauss–Newton
-inverse Hessian scaled by the residual variance, and the singular values of the scaled
-Jacobian tell which parameter combinations the data cannot separate (MODEL.md §7).
+inverse Hessian with each record's and channel's own residual variance (a sandwich, since
+the channels are normalised by their spread, not their noise), and the singular values of
+the scaled Jacobian tell which parameter combinations the data cannot separate (MODEL.md §7).
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def fit(
     *,
     free: Sequence[str] = DEFAULT_FREE,
     method: str = "zoh",
-    estimate_x0: bool = False,
+    estimate_x0: bool = True,
     warm_start_steps: int = 100,
     learning_rate: float = 0.05,
     max_iterations: int = 100,
@@ -97,8 +98,9 @@ def fit(
 
     Each record has ``u`` (N,) V, ``theta`` and ``alpha`` (N,) rad and ``dt`` s. Residuals
     are (θ̂ − θ)/s_θ and (α̂ − α)/s_α with s the record's standard deviation of that channel.
-    ``estimate_x0`` adds each record's initial state [θ, α, θ̇, α̇] to the unknowns (else
-    the record is taken to start at rest at its first measured angles). Stops when the
+    ``estimate_x0`` (default) adds each record's initial state [θ, α, θ̇, α̇] to the
+    unknowns; with ``False`` the record starts at rest at its first measured angles, whose
+    noise then biases the fit. Stops when the
     relative decrease of the loss and the step are below ``tolerance``. Raises
     :class:`FitError` if the start cannot be simulated or the fit diverges.
     """
@@ -209,13 +211,20 @@ def fit(
 
     jac = np.asarray(linearize_jit(z)[0])
     m, p = jac.shape
-    dof = max(m - p, 1)
-    sigma2 = 2 * current / dof
+    # Each (record, channel) block of residuals has its own noise level in normalised
+    # units, so the covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ.
+    rn = np.asarray(r)
+    bounds = np.cumsum([0] + [n for y in (y for _, y, _ in data) for n in (y.shape[1],) * 2])
+    inflate = m / max(m - p, 1)
+    meat = np.zeros((p, p))
+    for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
+        block = jac[start:stop]
+        meat += inflate * float(np.mean(rn[start:stop] ** 2)) * (block.T @ block)
     ident = _identifiability(jac[:, :n_free], free, identifiability_tolerance)
-    u_, s, vt = np.linalg.svd(jac, full_matrices=False)
+    _, s, vt = np.linalg.svd(jac, full_matrices=False)
     keep = s > identifiability_tolerance * s[0]
     inv = (vt[keep].T / s[keep] ** 2) @ vt[keep]
-    covariance = sigma2 * inv
+    covariance = inv @ meat @ inv
     std_log = np.sqrt(np.clip(np.diag(covariance), 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         correlation = covariance / np.outer(std_log, std_log)

@@ -101,3 +101,21 @@ def test_fit_of_the_shipped_prbs_log_recovers_its_sidecar_truth():
     result = fit(log, start)  # the log was made on the nonlinear model; the fit is linear
     for name in ("Ks", "Jl", "Km", "Kt"):
         assert abs(getattr(result.params, name) / truth[name] - 1) < 0.01, name
+
+
+def test_95_percent_intervals_cover_the_truth_in_seeded_monte_carlo():
+    """A small Monte Carlo: 12 noisy records × 4 parameters; 95 % intervals, so ≈ 46 of 48."""
+    u = sysid.signals.prbs(1500, DT, amplitude=1.0, seed=3, bit_time=0.05)
+    traj = sysid.simulate(Q, u, dt=DT)
+    start = Q.replace(Ks=0.8 * Q.Ks, Jl=1.2 * Q.Jl)
+    covered = 0
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        record = SimpleNamespace(
+            u=u, dt=DT, theta=np.asarray(traj.theta) + 1e-3 * rng.standard_normal(1500),
+            alpha=np.asarray(traj.alpha) + 1e-3 * rng.standard_normal(1500))
+        result = fit(record, start, warm_start_steps=0)
+        for name, truth in TRUE_FREE.items():
+            low, high = result.ci95[name]
+            covered += low <= truth <= high
+    assert 41 <= covered <= 48
