@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import dataclasses
 import math
 import os
@@ -362,47 +361,13 @@ def _read_voltage_csv(name: str, n: int) -> np.ndarray:
     where = f"--input file:{name}"
     if not name:
         raise CommandError(f"{where}: no file name after 'file:' (expected file:PATH.csv)")
-    rows: list[tuple[int, list[str]]] = []
     try:
-        with open(name, newline="", encoding="utf-8-sig") as stream:
-            reader = csv.reader(stream)
-            for row in reader:
-                if row:  # blank lines carry no sample
-                    rows.append((reader.line_num, row))
-    except FileNotFoundError:
-        raise CommandError(f"{where}: file not found") from None
-    except IsADirectoryError:
-        raise CommandError(f"{where}: is a folder, not a file") from None
-    except UnicodeDecodeError:
-        raise CommandError(f"{where}: not a UTF-8 text (CSV) file") from None
-    except csv.Error as err:
-        raise CommandError(f"{where}: not valid CSV near line {reader.line_num} ({err})") from None
-    except OSError as err:
-        raise CommandError(f"{where}: cannot read the file ({err.strerror})") from None
-    if not rows:
-        raise CommandError(f"{where}: the file is empty (expected a header row with a column "
-                           "'u', then one row per sample)")
-    header = [cell.strip() for cell in rows[0][1]]
-    if header.count("u") != 1:
-        problem = "appears more than once" if "u" in header else "is missing"
-        raise CommandError(f"{where}: column 'u' {problem} in the header row (columns: "
-                           f"{', '.join(repr(c) for c in header)})")
-    column = header.index("u")
-    data = rows[1:]
-    if len(data) != n:
-        raise CommandError(f"{where}: has {len(data)} data rows in column 'u', but "
+        u = data.read_csv_columns(name, {"u": "u"})["u"]
+    except data.DataError as err:
+        raise CommandError(f"--input: {err}") from None
+    if len(u) != n:
+        raise CommandError(f"{where}: has {len(u)} data rows in column 'u', but "
                            f"round(duration/dt) = {n} are needed")
-    u = np.empty(n)
-    for k, (line, row) in enumerate(data):
-        at = f"{where}: row {k + 1} (line {line}), column 'u'"
-        if len(row) <= column:
-            raise CommandError(f"{at}: no value (the row has {len(row)} cells)")
-        try:
-            u[k] = float(row[column])
-        except ValueError:
-            raise CommandError(f"{at}: {row[column]!r} is not a number") from None
-        if not math.isfinite(u[k]):
-            raise CommandError(f"{at}: {row[column]!r} is not finite")
     return u
 
 

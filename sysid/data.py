@@ -185,6 +185,18 @@ def read_sidecar(path: str | os.PathLike) -> Any | None:
 
 
 def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    columns = read_csv_columns(path, names)
+    _check_count(path, len(next(iter(columns.values()))))
+    return columns
+
+
+def read_csv_columns(path: str | os.PathLike, names: Mapping[str, str]) -> dict[str, np.ndarray]:
+    """The named columns of a CSV file with a header row, as float arrays (one per sample).
+
+    ``names`` maps our names to the file's column names. Every cell must be a finite number;
+    a problem raises :class:`DataError` naming the file, the column and the row.
+    """
+    path = Path(path)
     rows: list[tuple[int, list[str]]] = []
     try:
         with open(path, newline="", encoding="utf-8-sig") as stream:
@@ -192,6 +204,10 @@ def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
             for row in reader:
                 if any(cell.strip() for cell in row):  # blank lines carry no sample
                     rows.append((reader.line_num, row))
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise DataError(f"{path}: is a folder, not a file") from None
     except UnicodeDecodeError:
         raise DataError(f"{path}: not a UTF-8 text (CSV) file") from None
     except csv.Error as err:
@@ -211,7 +227,6 @@ def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
             raise DataError(f"{path}: column {label!r} {problem} in the header row "
                             f"(columns: {', '.join(repr(c) for c in header)})")
         indices[ours] = header.index(theirs), label
-    _check_count(path, len(data))
     out = {ours: np.empty(len(data)) for ours in names}
     for k, (line, row) in enumerate(data):
         for ours, (index, label) in indices.items():
