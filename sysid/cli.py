@@ -100,6 +100,32 @@ def _build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--out", required=True, metavar="FILE.csv",
                      help="output CSV file (the sidecar is FILE.csv.json)")
     syn.add_argument("--force", action="store_true", help="overwrite existing output files")
+
+    fit = commands.add_parser(
+        "fit", help="fit the physical parameters to logged records, with uncertainty",
+        description="Fit the free parameters (default Ks,Jl,Km,Kt: identifiable with Jh, Beq, "
+        "Kg, Rm and the efficiencies fixed, MODEL.md section 7) to one or more logs sharing "
+        "them; each log's initial state is estimated. Writes DIR/result.json, DIR/params.json "
+        "(usable by --params/--init) and DIR/fit.png.",
+    )
+    fit.set_defaults(handler=_fit, prog=fit.prog)
+    fit.add_argument("data", nargs="+", metavar="DATA", help="log files (.csv, .npz, .mat)")
+    fit.add_argument("--init", required=True, metavar="SET|PATH.json",
+                     help="starting parameters: a named set or a JSON file")
+    fit.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override starting parameters (SI)")
+    fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
+                     help="comma-separated free parameters (default %(default)s)")
+    fit.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
+                     help="column names in the logs when they differ from t,u,theta,alpha")
+    fit.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
+                     help="angle unit in the logs (default rad)")
+    fit.add_argument("--method", choices=METHODS, default="zoh",
+                     help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
+    fit.add_argument("--validate", nargs="+", default=[], metavar="DATA",
+                     help="logs to report the fitted model's FIT %% on (not fitted)")
+    fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    fit.add_argument("--force", action="store_true", help="replace an existing output folder")
     return parser
 
 
@@ -229,6 +255,141 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fit(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise CommandError(f"--out {args.out}: folder {str(out.parent)!r} does not exist")
+    if out.exists() and not args.force:
+        raise CommandError(f"--out {args.out}: exists (pass --force to replace it)")
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {args.out}: is a file, not a folder")
+    params, label = _parameters(args.init, args.set, flag="--init")
+    free = tuple(name.strip() for name in args.free.split(",") if name.strip())
+    unknown = [name for name in free if name not in sysid.PARAM_NAMES]
+    if unknown or not free:
+        raise CommandError(f"--free {args.free!r}: unknown parameter {unknown[0]!r}"
+                           if unknown else "--free: name at least one parameter")
+    try:
+        columns = data.parse_columns(args.columns) if args.columns else None
+        records = [data.load_experiment(p, columns=columns, units=args.units) for p in args.data]
+        checks = [data.load_experiment(p, columns=columns, units=args.units)
+                  for p in args.validate]
+    except data.DataError as err:
+        raise CommandError(str(err)) from None
+    samples = sum(len(r.t) for r in records)
+    print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
+          f"({args.method}) ...", flush=True)
+    try:
+        result = sysid.fit(records, params, free=free, method=args.method)
+    except ValueError as err:
+        raise CommandError(str(err)) from None
+    except sysid.FitError as err:
+        raise CommandError(f"fit failed: {err}", status=1) from None
+    predictions = [np.asarray(sysid.simulate(result.params, r.u, dt=r.dt, x0=x0,
+                                             method=args.method).x)
+                   for r, x0 in zip(records, result.x0, strict=True)]
+    validation = None
+    if checks:
+        scores = []
+        for r in checks:
+            x = sysid.simulate(result.params, r.u, dt=r.dt, method=args.method,
+                               x0=[float(r.theta[0]), float(r.alpha[0]), 0.0, 0.0]).x
+            scores.append({"theta": float(sysid.fit_percent(r.theta, x[:, 0])),
+                           "alpha": float(sysid.fit_percent(r.alpha, x[:, 1]))})
+        validation = {c: float(np.mean([s[c] for s in scores])) for c in ("theta", "alpha")}
+    truth = _sidecar_truth(records)
+    print(_fit_table(result, truth))
+    _print_fit_summary(result, validation)
+    _write_fit(out, result, records, predictions, validation, args, title=label)
+    print(f"wrote {out}/result.json, params.json and fit.png")
+    return 0
+
+
+def _sidecar_truth(records) -> dict[str, float] | None:
+    sidecar = records[0].metadata.get("sidecar")
+    if isinstance(sidecar, dict) and isinstance(sidecar.get("params"), dict):
+        return sidecar["params"]
+    return None
+
+
+def _fit_table(result, truth: dict[str, float] | None) -> str:
+    lines = [f"{'parameter':<10} {'estimate':>13} {'± std':>11} {'95 % interval':>27}"
+             + (f" {'true':>13}" if truth else "")]
+    for name in sysid.PARAM_NAMES:
+        value = getattr(result.params, name)
+        if name in result.free:
+            std, ci = result.std[name], result.ci95[name]
+            spread = f"{std:11.3e}" if std is not None else f"{'(not ident.)':>11}"
+            interval = f"[{ci[0]:.5g}, {ci[1]:.5g}]" if ci is not None else "—"
+            row = f"{name:<10} {value:13.6g} {spread} {interval:>27}"
+            if truth and name in truth:
+                row += f" {truth[name]:13.6g}"
+            lines.append(row)
+    return "\n".join(lines)
+
+
+def _print_fit_summary(result, validation) -> None:
+    fits = "; ".join(f"θ {f['theta']:.2f} %, α {f['alpha']:.2f} %" for f in result.fit_percent)
+    print(f"FIT: {fits}" + (f" | validation: θ {validation['theta']:.2f} %, "
+                            f"α {validation['alpha']:.2f} %" if validation else ""))
+    status = "converged" if result.converged else "NOT converged"
+    print(f"{status} after {result.iterations} Levenberg-Marquardt iterations, "
+          f"loss {result.loss:.6g}")
+    for combo in result.identifiability.unidentifiable:
+        product = " · ".join(f"{k}^{v:g}" for k, v in combo.items())
+        print(f"warning: the data cannot determine {product}: fix one of "
+              f"{', '.join(combo)} (no interval is given for them)")
+
+
+def _write_fit(out: Path, result, records, predictions, validation, args, *, title: str
+               ) -> None:
+    """Write the three files into a fresh folder beside ``out``, then swap it in."""
+    import json
+    import shutil
+    import tempfile
+
+    from .plots import plot_fit
+
+    ident = result.identifiability
+    document = {
+        "params": {name: {"value": float(getattr(result.params, name)),
+                          "free": name in result.free, "std": result.std[name],
+                          "ci95": list(result.ci95[name]) if result.ci95[name] else None}
+                   for name in sysid.PARAM_NAMES},
+        "fit_percent": {c: float(np.mean([f[c] for f in result.fit_percent]))
+                        for c in ("theta", "alpha")},
+        "fit_percent_per_record": result.fit_percent,
+        "validation_fit_percent": validation,
+        "x0": [[float(v) for v in x0] for x0 in result.x0],
+        "converged": result.converged, "iterations": result.iterations,
+        "loss": result.loss,
+        "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,
+                            "singular_values": [float(v) for v in ident.singular_values],
+                            "unidentifiable": ident.unidentifiable},
+        "correlation": np.where(np.isfinite(result.correlation), result.correlation,
+                                0.0)[:len(result.free), :len(result.free)].tolist(),
+        "data": [str(p) for p in args.data], "validate": [str(p) for p in args.validate],
+        "method": args.method, "sysid_version": sysid.__version__,
+    }
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        (staging / "result.json").write_text(json.dumps(document, indent=2) + "\n")
+        sysid.save_params(result.params, staging / "params.json")
+        plot_fit(records, predictions, staging / "fit.png", title=f"fit from {title}")
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            os.replace(staging, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(staging, out)
+    except OSError as err:
+        raise CommandError(f"cannot write {out} ({err.strerror})", status=1) from None
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+
+
 def _check_sensor_options(args: argparse.Namespace, n: int) -> None:
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise CommandError(f"--noise must be a finite number of rad >= 0, got {args.noise:g}")
@@ -304,12 +465,13 @@ def _initial_state(text: str | None) -> np.ndarray | None:
     return np.array(values)
 
 
-def _parameters(source: str, overrides: list[str]) -> tuple[sysid.Params, str]:
-    """The ``--params`` set with the ``--set`` overrides, and a label naming both."""
+def _parameters(source: str, overrides: list[str], *, flag: str = "--params"
+                ) -> tuple[sysid.Params, str]:
+    """The ``--params`` (or ``--init``) set with the ``--set`` overrides, and a label."""
     try:
         base = sysid.load_params(source)
     except ParamsError as err:
-        raise CommandError(f"--params: {err}") from None
+        raise CommandError(f"{flag}: {err}") from None
     changes: dict[str, float] = {}
     given: dict[str, str] = {}
     for item in overrides:

@@ -47,3 +47,38 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
     if title is not None:
         fig.suptitle(title)
     fig.savefig(path, format="png", dpi=100)
+
+
+def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None
+             ) -> None:
+    """Write a PNG laying fitted responses over measured ones, with residuals.
+
+    ``records`` have ``t``, ``theta``, ``alpha`` (N,) [s, rad]; ``predictions`` are the
+    matching (N, 4) simulated states. One column per record: θ measured and fitted [deg],
+    α measured and fitted [deg], and both residuals [deg].
+    """
+    fig = Figure(figsize=(5.0 * len(records) + 1.0, 7.0), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(3, len(records), sharex="col", squeeze=False))
+    for k, (record, x) in enumerate(zip(records, predictions, strict=True)):
+        t = np.asarray(record.t)
+        x = np.asarray(x)
+        theta, alpha = np.degrees(np.asarray(record.theta)), np.degrees(np.asarray(record.alpha))
+        ax_theta, ax_alpha, ax_res = axes[:, k]
+        ax_theta.plot(t, theta, color="0.6", label="measured")
+        ax_theta.plot(t, np.degrees(x[:, 0]), "--", label="fitted")
+        ax_theta.set_ylabel("hub θ [deg]")
+        ax_theta.legend(loc="best")
+        ax_alpha.plot(t, alpha, color="0.6", label="measured")
+        ax_alpha.plot(t, np.degrees(x[:, 1]), "--", color="tab:red", label="fitted")
+        ax_alpha.set_ylabel("deflection α [deg]")
+        ax_res.plot(t, theta - np.degrees(x[:, 0]), label="θ residual")
+        ax_res.plot(t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
+        ax_res.set_ylabel("residual [deg]")
+        ax_res.set_xlabel("time t [s]")
+        ax_res.legend(loc="best")
+        ax_theta.set_title(os.path.basename(str(record.metadata.get("source", f"record {k}"))))
+        for ax in (ax_theta, ax_alpha, ax_res):
+            ax.grid(True, alpha=0.3)
+    if title is not None:
+        fig.suptitle(title)
+    fig.savefig(path, format="png", dpi=100)

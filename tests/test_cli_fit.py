@@ -1,0 +1,76 @@
+"""The `sysid fit` command end to end, and its bad-input cases."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+import sysid
+from sysid.cli import main
+
+DATA = Path(__file__).parents[1] / "data"
+
+
+def test_fit_command_end_to_end(tmp_path, capsys):
+    out = tmp_path / "fit"
+    status = main(["fit", str(DATA / "quanser2010_prbs.csv"), "--init", "quanser2010",
+                   "--set", "Ks=0.8,Jl=0.0025,Km=0.01", "--validate",
+                   str(DATA / "quanser2010_square.csv"), "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert status == 0
+    assert "95 % interval" in printed and "true" in printed and "converged" in printed
+    result = json.loads((out / "result.json").read_text())
+    truth = json.loads((DATA / "quanser2010_prbs.csv.json").read_text())["params"]
+    for name in ("Ks", "Jl", "Km", "Kt"):
+        entry = result["params"][name]
+        assert entry["free"] and abs(entry["value"] / truth[name] - 1) < 0.01
+        assert entry["ci95"][0] < entry["value"] < entry["ci95"][1] and entry["std"] > 0
+    assert result["params"]["Jh"] == {"value": truth["Jh"], "free": False, "std": None,
+                                      "ci95": None}
+    assert result["fit_percent"]["theta"] > 99 and result["validation_fit_percent"]["alpha"] > 95
+    assert result["converged"] and result["identifiability"]["ok"]
+    assert len(result["x0"]) == 1 and len(result["x0"][0]) == 4
+    fitted = sysid.load_params(out / "params.json")  # usable as --params / --init
+    assert abs(fitted.Ks / truth["Ks"] - 1) < 0.01
+    assert (out / "fit.png").read_bytes()[:4] == b"\x89PNG"
+    # an existing folder is kept without --force, replaced with it
+    assert main(["fit", str(DATA / "quanser2010_prbs.csv"), "--init", "quanser2010",
+                 "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_fit_warns_about_an_unidentifiable_combination(tmp_path, capsys):
+    status = main(["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
+                   "--free", "Ks,Jl,Kt,Rm", "--set", "Rm=3", "--out", str(tmp_path / "f")])
+    printed = capsys.readouterr().out
+    assert status == 0
+    assert "cannot determine" in printed and "Kt" in printed and "Rm" in printed
+    result = json.loads((tmp_path / "f" / "result.json").read_text())
+    assert not result["identifiability"]["ok"]
+    assert result["params"]["Rm"]["ci95"] is None
+
+
+@pytest.mark.parametrize(
+    "extra, fragment",
+    [(["--free", "Ks,Kx"], "unknown parameter 'Kx'"),
+     (["--init", "nope"], "--init: unknown parameter set 'nope'"),
+     (["--columns", "t=time"], "column 'time (t)' is missing"),
+     (["--units", "grad"], "invalid choice: 'grad'"),
+     (["--validate", "missing.csv"], "missing.csv: file not found")],
+)
+def test_fit_bad_input(tmp_path, capsys, extra, fragment):
+    args = ["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
+            "--out", str(tmp_path / "f"), *extra]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "f").exists()
+
+
+def test_fit_missing_output_parent_and_data(tmp_path, capsys):
+    assert main(["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
+                 "--out", str(tmp_path / "no" / "f")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["fit", str(tmp_path / "absent.csv"), "--init", "quanser2010",
+                 "--out", str(tmp_path / "f")]) == 2
+    assert "absent.csv: file not found" in capsys.readouterr().err
