@@ -7,10 +7,11 @@ u_k is held on [t_k, t_{k+1}). Two methods:
   model about the hanging rest (:func:`sysid.model.linear_model`), evaluated in blocks as one
   matrix product so that only one step in ~20 is sequential (small float64 scans are slow
   on CPU, jax issue 36799).
-- ``"ode"``: the nonlinear model (gravity, Coulomb friction) integrated by diffrax with an
-  adaptive Tsit5 step and the solver restarted at every sample, so the held input never
-  crosses a step. A batch is one vectorised system with shared steps, controlled by the
-  worst trajectory's error.
+- ``"ode"``: the nonlinear model (gravity, Coulomb friction) with diffrax's Tsit5, the input
+  held within each sample (no step crosses a switch): one error-checked step per sample,
+  and where any step misses rtol/atol an adaptive ``diffeqsolve`` restarted at every
+  sample. A batch is one vectorised system with shared steps, controlled by the worst
+  trajectory's error.
 
 Float64 is recommended (``jax.config.update("jax_enable_x64", True)`` before any array is
 made); ``import sysid`` does not change it.
