@@ -13,6 +13,7 @@ from .data import load_experiment as load_experiment
 from .data import load_quanser_flexlink as load_quanser_flexlink
 from .data import parse_columns as parse_columns
 from .data import save_experiment as save_experiment
+from .data import synthesize as synthesize
 from .identify import DEFAULT_FREE as DEFAULT_FREE
 from .identify import FitError as FitError
 from .identify import FitResult as FitResult

@@ -234,9 +234,12 @@ def _synth(args: argparse.Namespace) -> int:
     _output_path(str(sidecar), "--out (sidecar)", force=args.force)
     commanded = _voltage(args.input, n, dt)
 
-    log = synthesize(params, commanded, dt=dt, x0=x0, method=args.method, noise=args.noise,
-                     quantize=args.quantize, saturate=args.saturate, delay=args.delay,
-                     seed=args.seed)
+    try:
+        log = data.synthesize(params, commanded, dt=dt, x0=x0, method=args.method,
+                              noise=args.noise, quantize=args.quantize,
+                              saturate=args.saturate, delay=args.delay, seed=args.seed)
+    except sysid.SimulationError as err:
+        raise CommandError(f"simulation failed: {err}", status=1) from None
     log = dataclasses.replace(log, metadata={"sidecar": {
         "params": params.to_dict(), "source": "sysid synth", "sysid_version": sysid.__version__,
         "params_label": label, "input": args.input, "duration": args.duration, "dt": dt,
@@ -404,33 +407,6 @@ def _check_sensor_options(args: argparse.Namespace, n: int) -> None:
                            f"the record (N = {n}), got {args.delay}")
     if args.seed < 0:
         raise CommandError(f"--seed must be an integer >= 0, got {args.seed}")
-
-
-def synthesize(params: sysid.Params, commanded: np.ndarray, *, dt: float,
-               x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
-               quantize: int | None = None, saturate: float | None = None, delay: int = 0,
-               seed: int = 0) -> data.Experiment:
-    """The log a DAQ would record when ``commanded`` (N,) [V] drives the plant.
-
-    The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
-    plant sees it ``delay`` samples late (zeros first); N(0, ``noise``²) rad noise from
-    ``numpy.random.default_rng(seed)`` is added to θ and α (θ's N draws, then α's), which are
-    then rounded to the nearest of ``quantize`` counts per revolution. Status-1
-    :class:`CommandError` if the simulation fails.
-    """
-    u = np.asarray(commanded, dtype=float)
-    if saturate is not None:
-        u = np.clip(u, -saturate, saturate)
-    seen = np.concatenate([np.zeros(delay), u[:u.shape[0] - delay]]) if delay else u
-    x = _run(params, seen, dt=dt, x0=x0, method=method)
-    angles = x[:, :2].T.copy()  # (2, N): theta, alpha
-    if noise > 0:
-        angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
-    if quantize is not None:
-        count = 2.0 * np.pi / quantize
-        angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
-    t = dt * np.arange(u.shape[0])
-    return data.Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)
 
 
 def _record_length(duration: float, dt: float) -> tuple[int, float]:

@@ -22,6 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from .params import Params
+from .simulate import simulate
+
 SIGNALS: tuple[str, ...] = ("t", "u", "theta", "alpha")
 """The signals of an experiment, in file order: time [s], voltage [V], hub and deflection
 angles [rad]."""
@@ -403,3 +406,30 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
     }
     return Experiment(t=t, u=tables["data_vm"][:, 1], theta=np.deg2rad(tables["data_theta"][:, 2]),
                       alpha=np.deg2rad(tables["data_alpha"][:, 1]), dt=dt, metadata=metadata)
+
+
+def synthesize(params: Params, commanded: np.ndarray, *, dt: float,
+               x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
+               quantize: int | None = None, saturate: float | None = None, delay: int = 0,
+               seed: int = 0) -> Experiment:
+    """The log a DAQ would record when ``commanded`` (N,) [V] drives the plant.
+
+    The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
+    plant sees it ``delay`` samples late (zeros first); N(0, ``noise``²) rad noise from
+    ``numpy.random.default_rng(seed)`` is added to θ and α (θ's N draws, then α's), which are
+    then rounded to the nearest of ``quantize`` counts per revolution. Raises
+    :class:`~sysid.SimulationError` if the simulation fails.
+    """
+    u = np.asarray(commanded, dtype=float)
+    if saturate is not None:
+        u = np.clip(u, -saturate, saturate)
+    seen = np.concatenate([np.zeros(delay), u[:u.shape[0] - delay]]) if delay else u
+    x = np.asarray(simulate(params, seen, dt=dt, x0=x0, method=method).x)
+    angles = x[:, :2].T.copy()  # (2, N): theta, alpha
+    if noise > 0:
+        angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
+    if quantize is not None:
+        count = 2.0 * np.pi / quantize
+        angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
+    t = dt * np.arange(u.shape[0])
+    return Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)

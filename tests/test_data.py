@@ -12,7 +12,7 @@ import scipy.io
 
 import sysid
 from sysid import signals
-from sysid.cli import main, synthesize
+from sysid.cli import main
 from sysid.data import (
     DataError,
     Experiment,
@@ -21,6 +21,7 @@ from sysid.data import (
     parse_columns,
     save_experiment,
     sidecar_path,
+    synthesize,
 )
 
 DATA = Path(__file__).parents[1] / "data"
