@@ -288,9 +288,6 @@ def _fit(args: argparse.Namespace) -> int:
         raise CommandError(str(err)) from None
     except sysid.FitError as err:
         raise CommandError(f"fit failed: {err}", status=1) from None
-    predictions = [np.asarray(sysid.simulate(result.params, r.u, dt=r.dt, x0=x0,
-                                             method=args.method).x)
-                   for r, x0 in zip(records, result.x0, strict=True)]
     validation = None
     if checks:
         scores = []
@@ -303,7 +300,7 @@ def _fit(args: argparse.Namespace) -> int:
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
     _print_fit_summary(result, validation)
-    _write_fit(out, result, records, predictions, validation, args, title=label)
+    _write_fit(out, result, records, validation, args, title=label)
     print(f"wrote {out}/result.json, params.json and fit.png")
     return 0
 
@@ -344,8 +341,7 @@ def _print_fit_summary(result, validation) -> None:
               f"{', '.join(combo)} (no interval is given for them)")
 
 
-def _write_fit(out: Path, result, records, predictions, validation, args, *, title: str
-               ) -> None:
+def _write_fit(out: Path, result, records, validation, args, *, title: str) -> None:
     """Write the three files into a fresh folder beside ``out``, then swap it in."""
     import json
     import shutil
@@ -378,7 +374,7 @@ def _write_fit(out: Path, result, records, predictions, validation, args, *, tit
     try:
         (staging / "result.json").write_text(json.dumps(document, indent=2) + "\n")
         sysid.save_params(result.params, staging / "params.json")
-        plot_fit(records, predictions, staging / "fit.png", title=f"fit from {title}")
+        plot_fit(records, result.states, staging / "fit.png", title=f"fit from {title}")
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)

@@ -57,7 +57,8 @@ class Identifiability(NamedTuple):
 
 class FitResult(NamedTuple):
     """What :func:`fit` found. ``std``, ``ci95`` are None for fixed parameters and for free
-    ones the data cannot identify; ``ci95`` is the log-normal 95 % interval."""
+    ones the data cannot identify; ``ci95`` is the log-normal 95 % interval. ``states`` are
+    the fitted model's (N, 4) states per record, from its estimated ``x0``."""
 
     params: Params
     free: tuple[str, ...]
@@ -66,6 +67,7 @@ class FitResult(NamedTuple):
     covariance: np.ndarray
     correlation: np.ndarray
     x0: list[np.ndarray]
+    states: list[np.ndarray]
     fit_percent: list[dict[str, float]]
     loss: float
     iterations: int
@@ -143,7 +145,11 @@ def fit(
 
     residuals_jit = jax.jit(residuals)
     # Forward mode: p tangents through the simulator give the whole Jacobian at once.
-    linearize_jit = jax.jit(jax.jacfwd(lambda q: (residuals(q)[0], residuals(q)), has_aux=True))
+    def residuals_with_aux(q):
+        r, ok = residuals(q)
+        return r, (r, ok)
+
+    linearize_jit = jax.jit(jax.jacfwd(residuals_with_aux, has_aux=True))
 
     def cost(z):
         r, ok = residuals_jit(z)
@@ -241,15 +247,16 @@ def fit(
             ci95[name] = (value * math.exp(-Z95 * std_log[i]), value * math.exp(Z95 * std_log[i]))
         else:
             std[name], ci95[name] = None, None
-    fits = []
+    fits, states = [], []
     for (u, y, dt), x0 in zip(data, x0s, strict=True):
         traj = simulate(params, u, dt=dt, x0=x0, method=method)
+        states.append(np.asarray(traj.x))
         fits.append({"theta": float(fit_percent(y[0], traj.theta)),
                      "alpha": float(fit_percent(y[1], traj.alpha))})
     return FitResult(
         params=jax.tree.map(lambda v: float(v), params), free=free, std=std, ci95=ci95,
         covariance=covariance, correlation=correlation,
-        x0=[np.asarray(x) for x in x0s], fit_percent=fits, loss=current,
+        x0=[np.asarray(x) for x in x0s], states=states, fit_percent=fits, loss=current,
         iterations=iterations, converged=converged, identifiability=ident,
     )
 
