@@ -15,9 +15,12 @@ from .data import parse_columns as parse_columns
 from .data import save_experiment as save_experiment
 from .data import synthesize as synthesize
 from .identify import DEFAULT_FREE as DEFAULT_FREE
+from .identify import Comparison as Comparison
 from .identify import FitError as FitError
+from .identify import FitProgress as FitProgress
 from .identify import FitResult as FitResult
 from .identify import Identifiability as Identifiability
+from .identify import compare as compare
 from .identify import fit as fit
 from .metrics import WhitenessTest as WhitenessTest
 from .metrics import fit_percent as fit_percent

@@ -122,8 +122,18 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="angle unit in the logs (default rad)")
     fit.add_argument("--method", choices=METHODS, default="zoh",
                      help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
+    fit.add_argument("--bounds", metavar="NAME=LO:HI[,NAME=LO:HI]",
+                     help="bounds on free parameters in SI (either side may be empty), "
+                     "e.g. Ks=0.5:3,Jl=:0.01")
+    fit.add_argument("--segment", type=float, metavar="SECONDS",
+                     help="multiple shooting: cut each log into segments of about this "
+                     "length, each from its own estimated state (for long or drifting logs)")
+    fit.add_argument("--continuity", type=float, default=100.0, metavar="WEIGHT",
+                     help="with --segment: weight of the jump between segments "
+                     "(default %(default)g; 0 lets every segment restart freely)")
     fit.add_argument("--validate", nargs="+", default=[], metavar="DATA",
-                     help="logs to report the fitted model's FIT %% on (not fitted)")
+                     help="logs to report the fitted model's FIT %% on (not fitted; "
+                     "each from its own estimated initial state)")
     fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
     fit.add_argument("--force", action="store_true", help="replace an existing output folder")
     return parser
@@ -279,30 +289,68 @@ def _fit(args: argparse.Namespace) -> int:
                   for p in args.validate]
     except data.DataError as err:
         raise CommandError(str(err)) from None
+    bounds = _bounds(args.bounds, free) if args.bounds else None
+    if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
+        raise CommandError(f"--segment must be a positive number of seconds, got {args.segment:g}")
+    if not (math.isfinite(args.continuity) and args.continuity >= 0):
+        raise CommandError(f"--continuity must be a finite weight >= 0, got {args.continuity:g}")
     samples = sum(len(r.t) for r in records)
     print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
           f"({args.method}) ...", flush=True)
     try:
-        result = sysid.fit(records, params, free=free, method=args.method)
+        result = sysid.fit(records, params, free=free, bounds=bounds, method=args.method,
+                           segment_duration=args.segment, continuity_weight=args.continuity,
+                           progress=_show_progress)
+        comparison = (sysid.compare(checks, result.params, method=args.method)
+                      if checks else None)
     except ValueError as err:
         raise CommandError(str(err)) from None
     except sysid.FitError as err:
         raise CommandError(f"fit failed: {err}", status=1) from None
     validation = None
-    if checks:
-        scores = []
-        for r in checks:
-            x = sysid.simulate(result.params, r.u, dt=r.dt, method=args.method,
-                               x0=[float(r.theta[0]), float(r.alpha[0]), 0.0, 0.0]).x
-            scores.append({"theta": float(sysid.fit_percent(r.theta, x[:, 0])),
-                           "alpha": float(sysid.fit_percent(r.alpha, x[:, 1]))})
-        validation = {c: float(np.mean([s[c] for s in scores])) for c in ("theta", "alpha")}
+    if comparison is not None:
+        validation = {c: float(np.mean([f[c] for f in comparison.fit_percent]))
+                      for c in ("theta", "alpha")}
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
     _print_fit_summary(result, validation)
     _write_fit(out, result, records, validation, args, title=label)
     print(f"wrote {out}/result.json, params.json and fit.png")
     return 0
+
+
+def _show_progress(report: sysid.FitProgress) -> None:
+    """One line on stderr per LM iteration and every 25 Adam steps."""
+    if report.stage == "lm" or report.iteration % 25 == 0:
+        stage = "Levenberg-Marquardt" if report.stage == "lm" else "Adam warm start"
+        print(f"  {stage} {report.iteration:3d}: loss {report.loss:.6g}", file=sys.stderr,
+              flush=True)
+
+
+def _bounds(text: str, free: tuple[str, ...]) -> dict[str, tuple[float | None, float | None]]:
+    bounds: dict[str, tuple[float | None, float | None]] = {}
+    for item in (part.strip() for part in text.split(",")):
+        name, sep, span = item.partition("=")
+        low, colon, high = span.partition(":")
+        if not sep or not colon:
+            raise CommandError(f"--bounds {item!r}: expected NAME=LO:HI (either side may be "
+                               "empty)")
+        name = name.strip()
+        if name not in free:
+            raise CommandError(f"--bounds {item!r}: {name!r} is not among --free")
+        limits = []
+        for side, value in (("lower", low), ("upper", high)):
+            value = value.strip()
+            try:
+                number = float(value) if value else None
+            except ValueError:
+                raise CommandError(f"--bounds {item!r}: {side} bound {value!r} is not a "
+                                   "number") from None
+            if number is not None and not math.isfinite(number):
+                raise CommandError(f"--bounds {item!r}: {side} bound must be finite")
+            limits.append(number)
+        bounds[name] = (limits[0], limits[1])
+    return bounds
 
 
 def _sidecar_truth(records) -> dict[str, float] | None:
@@ -319,7 +367,9 @@ def _fit_table(result, truth: dict[str, float] | None) -> str:
         value = getattr(result.params, name)
         if name in result.free:
             std, ci = result.std[name], result.ci95[name]
-            spread = f"{std:11.3e}" if std is not None else f"{'(not ident.)':>11}"
+            spread = (f"{std:11.3e}" if std is not None else
+                      f"{'(at bound)':>11}" if name in result.at_bound else
+                      f"{'(not ident.)':>11}")
             interval = f"[{ci[0]:.5g}, {ci[1]:.5g}]" if ci is not None else "—"
             row = f"{name:<10} {value:13.6g} {spread} {interval:>27}"
             if truth and name in truth:
@@ -335,6 +385,13 @@ def _print_fit_summary(result, validation) -> None:
     status = "converged" if result.converged else "NOT converged"
     print(f"{status} after {result.iterations} Levenberg-Marquardt iterations, "
           f"loss {result.loss:.6g}")
+    for name in result.at_bound:
+        print(f"warning: {name} ended at its bound; no interval is given for it")
+    for i, fit_white in enumerate(result.whiteness):
+        coloured = [c for c, test in fit_white.items() if not test.white]
+        if coloured:
+            print(f"note: record {i + 1}: the residuals of {' and '.join(coloured)} are not "
+                  "white (Ljung-Box, 1 %): the model leaves structure in the data")
     for combo in result.identifiability.unidentifiable:
         product = " · ".join(f"{k}^{v:g}" for k, v in combo.items())
         print(f"warning: the data cannot determine {product}: fix one of "
@@ -360,6 +417,10 @@ def _write_fit(out: Path, result, records, validation, args, *, title: str) -> N
         "fit_percent_per_record": result.fit_percent,
         "validation_fit_percent": validation,
         "x0": [[float(v) for v in x0] for x0 in result.x0],
+        "at_bound": list(result.at_bound), "segments": result.segments,
+        "whiteness": [{c: {"p_value": test.p_value, "white": test.white,
+                           "fraction_outside": test.fraction_outside}
+                       for c, test in fit_white.items()} for fit_white in result.whiteness],
         "converged": result.converged, "iterations": result.iterations,
         "loss": result.loss,
         "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,

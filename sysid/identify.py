@@ -1,19 +1,27 @@
 """Output-error grey-box fitting of the physical parameters, with uncertainty.
 
-:func:`fit` estimates the free parameters (kept positive by a log reparameterisation) and,
-optionally, each record's initial state, from one or several records sharing the
-parameters. It minimises the per-channel normalised output error of θ and α: a short optax
-Adam warm start, then Levenberg–Marquardt on the exact Jacobian (forward-mode autodiff
-through the simulator), stopping on convergence. The covariance is the Gauss–Newton
-inverse Hessian with each record's and channel's own residual variance (a sandwich, since
-the channels are normalised by their spread, not their noise), and the singular values of
-the scaled Jacobian tell which parameter combinations the data cannot separate (MODEL.md §7).
+:func:`fit` estimates the free parameters (kept positive by a log reparameterisation, and
+inside optional bounds by a smooth squashing of that log) and each record's initial state,
+from one or several records sharing the parameters. It minimises the per-channel normalised
+output error of θ and α: a short optax Adam warm start, then Levenberg–Marquardt on the exact
+Jacobian (forward-mode autodiff through the simulator), stopping on convergence.
+
+Long or drifting records can be cut into segments (multiple shooting): each segment starts
+from its own estimated state, simulated as one batch, and a weighted continuity residual ties
+each segment's end to the next one's start. A large weight gives the single-shooting optimum
+with a better-conditioned path to it; a small one lets unmodelled drift restart at each
+segment instead of spoiling the whole record.
+
+The covariance is the Gauss–Newton inverse Hessian with each record's and channel's own
+residual variance (a sandwich, since the channels are normalised by their spread, not their
+noise), and the singular values of the scaled Jacobian tell which parameter combinations the
+data cannot separate (MODEL.md §7).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -21,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .metrics import fit_percent
+from .metrics import WhitenessTest, fit_percent, whiteness
+from .model import COULOMB_SMOOTHING
 from .params import PARAM_NAMES, Params
 from .simulate import simulate, simulate_with_status
 
@@ -35,6 +44,16 @@ Z95 = 1.959963984540054
 
 class FitError(RuntimeError):
     """The fit could not start or diverged; the message says where."""
+
+
+class FitProgress(NamedTuple):
+    """One report to :func:`fit`'s ``progress`` callback: ``stage`` is ``"adam"`` or
+    ``"lm"``, ``loss`` ½‖r‖² of the normalised residuals, ``damping`` the LM damping."""
+
+    stage: str
+    iteration: int
+    loss: float
+    damping: float | None
 
 
 class Identifiability(NamedTuple):
@@ -56,23 +75,48 @@ class Identifiability(NamedTuple):
 
 
 class FitResult(NamedTuple):
-    """What :func:`fit` found. ``std``, ``ci95`` are None for fixed parameters and for free
-    ones the data cannot identify; ``ci95`` is the log-normal 95 % interval. ``states`` are
-    the fitted model's (N, 4) states per record, from its estimated ``x0``."""
+    """What :func:`fit` found.
+
+    ``std`` and ``ci95`` (the log-normal 95 % interval) are None for fixed parameters, for
+    free ones the data cannot identify and for those that ended at a bound (``at_bound``).
+    ``x0`` (4,) and ``states`` (N, 4) are each record's estimated initial state and the
+    fitted model simulated freely from it over the whole record, which is also what
+    ``fit_percent`` and ``whiteness`` (per channel, of the free-run residual) score, even
+    when the fit used segments. ``covariance`` and ``correlation`` cover the free parameters
+    in log, then the estimated states.
+    """
 
     params: Params
     free: tuple[str, ...]
     std: dict[str, float | None]
     ci95: dict[str, tuple[float, float] | None]
+    at_bound: tuple[str, ...]
     covariance: np.ndarray
     correlation: np.ndarray
     x0: list[np.ndarray]
     states: list[np.ndarray]
     fit_percent: list[dict[str, float]]
+    whiteness: list[dict[str, WhitenessTest]]
     loss: float
     iterations: int
     converged: bool
+    segments: list[int]
     identifiability: Identifiability
+
+
+class _Segmented(NamedTuple):
+    """One record cut into ``count`` segments of ``length`` samples (the last one padded)."""
+
+    u: jnp.ndarray          # (count, length + 1) V; the extra sample reaches the next start
+    y: jnp.ndarray          # (2, count, length) rad
+    valid: np.ndarray       # indices into the (count * length,) flattened samples, no padding
+    scale: jnp.ndarray      # (2, 1) channel spread of θ, α
+    state_scale: jnp.ndarray  # (4,) for the continuity residual
+    starts: np.ndarray      # (count, 4) starting guesses of the segment states
+    dt: float
+    samples: int
+    u_full: jnp.ndarray     # (N,) the record as given, for the free-run summary
+    y_full: jnp.ndarray     # (2, N)
 
 
 def _records(experiments) -> list:
@@ -83,72 +127,190 @@ def _records(experiments) -> list:
     return list(experiments)
 
 
+def _segment(record, segment_duration: float | None) -> _Segmented:
+    u = np.asarray(record.u, dtype=float)
+    y = np.stack([np.asarray(record.theta, dtype=float), np.asarray(record.alpha, dtype=float)])
+    dt = float(record.dt)
+    n = u.shape[0]
+    length = n if segment_duration is None else max(2, int(round(segment_duration / dt)))
+    count = max(1, math.ceil(n / length))
+    length = math.ceil(n / count)  # equal segments, at most count - 1 padded samples
+    index = np.minimum(np.arange(count)[:, None] * length + np.arange(length + 1), n - 1)
+    valid = np.flatnonzero(np.arange(count)[:, None] * length + np.arange(length) < n)
+    # Rates by central differences over ±10 ms: a start for the segment states and a scale.
+    half = max(1, int(round(0.01 / dt)))
+    padded = np.pad(y, ((0, 0), (half, half)), mode="edge")
+    rates = (padded[:, 2 * half:] - padded[:, :-2 * half]) / (2 * half * dt)
+    starts = np.concatenate([y[:, index[:, 0]], rates[:, index[:, 0]]]).T
+    angle_scale = y.std(axis=1)
+    rate_scale = rates.std(axis=1)
+    angle_scale = np.where(angle_scale > 0, angle_scale, 1.0)
+    rate_scale = np.where(rate_scale > 0, rate_scale, 1.0)
+    return _Segmented(
+        u=jnp.asarray(u[index]), y=jnp.asarray(y[:, index[:, :length]]), valid=valid,
+        scale=jnp.asarray(angle_scale[:, None]),
+        state_scale=jnp.asarray(np.concatenate([angle_scale, rate_scale])),
+        starts=starts, dt=dt, samples=n, u_full=jnp.asarray(u), y_full=jnp.asarray(y),
+    )
+
+
+LINEAR_SCALE = ("Beq", "Bl", "Tc")
+"""Damping and friction, which may vanish: fitted on a linear scale with a lower bound 0
+(in log a vanishing one sits on a flat plateau the fit cannot leave). The others in log."""
+
+
+class _Coordinate(NamedTuple):
+    """One free parameter's fitted coordinate z: log p, or p / ``unit`` for LINEAR_SCALE;
+    ``lower``/``upper`` bound z (the fit projects onto them)."""
+
+    log: bool
+    unit: float
+    lower: float
+    upper: float
+
+    def value(self, z):
+        return jnp.exp(z) if self.log else self.unit * z
+
+    def of(self, value: float) -> float:
+        return math.log(value) if self.log else value / self.unit
+
+    def dz_dlog(self, value: float) -> float:
+        """dz / d(log p) at ``value``: rescales Jacobian columns to log-parameter units."""
+        return 1.0 if self.log else value / self.unit
+
+
+def _coordinates(free, init, bounds) -> list[_Coordinate]:
+    bounds = dict(bounds or {})
+    unknown = sorted(set(bounds) - set(free))
+    if unknown:
+        raise ValueError(f"bounds: {unknown[0]!r} is not a free parameter")
+    coordinates = []
+    for name in free:
+        value = float(getattr(init, name))
+        if not value > 0:
+            raise ValueError(f"free parameter {name!r} must start positive")
+        low, high = bounds.get(name, (None, None))
+        low = 0.0 if low is None else float(low)
+        high = math.inf if high is None else float(high)
+        if not (0 <= low < high) or math.isnan(high):
+            raise ValueError(f"bounds: {name!r} needs 0 <= lower < upper, got ({low}, {high})")
+        if not low < value < high:
+            raise ValueError(f"bounds: {name!r} starts at {value:g}, outside its bounds "
+                             f"({low:g}, {high:g})")
+        if name in LINEAR_SCALE:
+            coordinates.append(_Coordinate(False, value, low / value, high / value))
+        else:
+            coordinates.append(_Coordinate(True, 1.0, math.log(low) if low > 0 else -math.inf,
+                                           math.log(high) if math.isfinite(high) else math.inf))
+    return coordinates
+
+
 def fit(
     experiments: Any,
     init: Params,
     *,
     free: Sequence[str] = DEFAULT_FREE,
+    bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
     method: str = "zoh",
     estimate_x0: bool = True,
-    warm_start_steps: int = 100,
-    learning_rate: float = 0.05,
+    segment_duration: float | None = None,
+    continuity_weight: float = 100.0,
+    coulomb_smoothing: float = COULOMB_SMOOTHING,
+    warm_start_steps: int = 30,
+    learning_rate: float = 0.01,
     max_iterations: int = 100,
     tolerance: float = 1e-10,
     identifiability_tolerance: float = 1e-5,
+    progress: Callable[[FitProgress], None] | None = None,
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
 
     Each record has ``u`` (N,) V, ``theta`` and ``alpha`` (N,) rad and ``dt`` s. Residuals
     are (θ̂ − θ)/s_θ and (α̂ − α)/s_α with s the record's standard deviation of that channel.
-    ``estimate_x0`` (default) adds each record's initial state [θ, α, θ̇, α̇] to the
-    unknowns; with ``False`` the record starts at rest at its first measured angles, whose
-    noise then biases the fit. Stops when the
-    relative decrease of the loss and the step are below ``tolerance``. Raises
-    :class:`FitError` if the start cannot be simulated or the fit diverges.
+
+    - ``free`` may be empty (only the initial states are estimated). ``bounds`` maps free
+      names to ``(lower, upper)`` in SI units (None for no bound).
+    - ``estimate_x0`` (default) adds each record's initial state [θ, α, θ̇, α̇] to the
+      unknowns; with ``False`` the record starts at rest at its first measured angles, whose
+      noise then biases the fit.
+    - ``segment_duration`` (s) cuts each record into segments of about that length, each
+      with its own estimated starting state (multiple shooting); a jump between one
+      segment's end and the next start costs ``continuity_weight`` × the jump in units of the
+      channel's spread (angles) or rate spread (rates).
+    - ``progress`` is called with a :class:`FitProgress` every Adam step and LM iteration.
+
+    Stops when the relative decrease of the loss and the step are below ``tolerance``.
+    Raises :class:`FitError` if the start cannot be simulated or the fit diverges.
     """
     records = _records(experiments)
     free = tuple(free)
     unknown = sorted(set(free) - set(PARAM_NAMES))
     if unknown:
         raise ValueError(f"free: unknown parameter {unknown[0]!r}")
-    if not free:
-        raise ValueError("free: at least one parameter must be free")
-    start_values = [float(getattr(init, name)) for name in free]
-    if any(v <= 0 for v in start_values):
-        bad = free[[v <= 0 for v in start_values].index(True)]
-        raise ValueError(f"free parameter {bad!r} must start positive (it is fitted in log)")
+    if len(set(free)) != len(free):
+        raise ValueError("free: a parameter is named twice")
+    if segment_duration is not None and not segment_duration > 0:
+        raise ValueError(f"segment_duration must be positive, got {segment_duration}")
+    if not continuity_weight >= 0:
+        raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
+    coordinates = _coordinates(free, init, bounds)
+    z_lower = np.array([c.lower for c in coordinates])
+    z_upper = np.array([c.upper for c in coordinates])
 
-    data = [(jnp.asarray(r.u), jnp.stack([jnp.asarray(r.theta), jnp.asarray(r.alpha)]),
-             float(r.dt)) for r in records]
-    scales = [jnp.std(y, axis=1, keepdims=True) for _, y, _ in data]
-    x0_start = [jnp.array([float(y[0, 0]), float(y[1, 0]), 0.0, 0.0]) for _, y, _ in data]
+    def project(z):
+        """Clip the parameter coordinates of z into their bounds."""
+        z = np.array(z, dtype=float)
+        z[:n_free] = np.clip(z[:n_free], z_lower, z_upper)
+        return jnp.asarray(z)
+    if not free and not estimate_x0:
+        raise ValueError("nothing to fit: no free parameter and estimate_x0=False")
+
+    segs = [_segment(r, segment_duration) for r in records]
     n_free = len(free)
+    # Unknowns: the free parameters' z, then per record the states that start its segments
+    # (the first one only when estimate_x0).
+    first_fixed = not estimate_x0
+    layout, offset = [], n_free
+    for seg in segs:
+        count = seg.u.shape[0] - (1 if first_fixed else 0)
+        layout.append((offset, count))
+        offset += 4 * count
+    rest = [jnp.array([seg.starts[0, 0], seg.starts[0, 1], 0.0, 0.0]) for seg in segs]
 
     def unpack(z):
-        params = init.replace(**{name: jnp.exp(z[i]) for i, name in enumerate(free)})
-        if estimate_x0:
-            x0s = [z[n_free + 4 * k: n_free + 4 * k + 4] for k in range(len(data))]
-        else:
-            x0s = x0_start
-        return params, x0s
+        params = init.replace(**{name: c.value(z[i])
+                                 for i, (name, c) in enumerate(zip(free, coordinates,
+                                                                   strict=True))})
+        starts = []
+        for seg_rest, (at, count) in zip(rest, layout, strict=True):
+            states = z[at: at + 4 * count].reshape(count, 4)
+            starts.append(jnp.concatenate([seg_rest[None], states]) if first_fixed else states)
+        return params, starts
 
     def residuals(z):
-        """Normalised residuals (M,) and whether every simulation went well."""
-        params, x0s = unpack(z)
-        parts, ok = [], True
-        for (u, y, dt), scale, x0 in zip(data, scales, x0s, strict=True):
-            _, x, status = simulate_with_status(params, u, x0=x0.astype(u.dtype), dt=dt,
-                                                method=method, autodiff="forward")
-            parts.append(((x[:, :2].T - y) / scale).ravel())
-            ok = ok & (status == 0)
-        return jnp.concatenate(parts), ok
+        """Normalised data residuals, then continuity residuals, and whether all went well."""
+        params, starts = unpack(z)
+        data_parts, link_parts, ok = [], [], True
+        for seg, x0 in zip(segs, starts, strict=True):
+            _, x, status = simulate_with_status(
+                params, seg.u, x0=x0, dt=seg.dt, method=method, autodiff="forward",
+                coulomb_smoothing=coulomb_smoothing)
+            ok = ok & jnp.all(status == 0)
+            for c in range(2):
+                error = ((x[:, :-1, c] - seg.y[c]) / seg.scale[c]).ravel()
+                data_parts.append(error[seg.valid])
+            if x0.shape[0] > 1:
+                jump = (x[:-1, -1, :] - x0[1:]) / seg.state_scale
+                link_parts.append(continuity_weight * jump.ravel())
+        return jnp.concatenate(data_parts + link_parts), ok
 
     residuals_jit = jax.jit(residuals)
-    # Forward mode: p tangents through the simulator give the whole Jacobian at once.
+
     def residuals_with_aux(q):
         r, ok = residuals(q)
         return r, (r, ok)
 
+    # Forward mode: one tangent per unknown through the simulator gives the whole Jacobian.
     linearize_jit = jax.jit(jax.jacfwd(residuals_with_aux, has_aux=True))
 
     def cost(z):
@@ -158,27 +320,32 @@ def fit(
             return math.inf, None
         return value, r
 
-    z = jnp.asarray(np.concatenate([np.log(start_values)]
-                                   + ([np.concatenate(x0_start)] if estimate_x0 else [])))
+    z0 = [np.array([c.of(float(getattr(init, name)))
+                    for c, name in zip(coordinates, free, strict=True)])]
+    for seg in segs:
+        z0.append((seg.starts[1:] if first_fixed else seg.starts).ravel())
+    z = jnp.asarray(np.concatenate(z0))
     current, r = cost(z)
     if r is None:
         raise FitError("the starting parameters cannot be simulated (non-finite states)")
 
-    # Warm start: Adam on the log parameters (gradient Jᵀr), keeping the best point seen.
+    # Warm start: Adam on z (gradient Jᵀr), keeping the best point seen.
     if warm_start_steps > 0:
         optimiser = optax.adam(learning_rate)
         state = optimiser.init(z)
         best_z, best = z, current
         trial = z
-        for _ in range(warm_start_steps):
+        for step_index in range(warm_start_steps):
             jac, (r_trial, ok) = linearize_jit(trial)
             value = 0.5 * float(r_trial @ r_trial)
             if not (bool(ok) and math.isfinite(value)):
                 break
             if value < best:
                 best_z, best = trial, value
+            if progress is not None:
+                progress(FitProgress("adam", step_index + 1, value, None))
             updates, state = optimiser.update(jac.T @ r_trial, state)
-            trial = optax.apply_updates(trial, updates)
+            trial = project(optax.apply_updates(trial, updates))
         z, (current, r) = best_z, cost(best_z)
 
     damping = 1e-3
@@ -197,7 +364,13 @@ def fit(
             except np.linalg.LinAlgError:
                 damping *= 10
                 continue
-            trial = z + step
+            # A trust region of one log unit (a factor e) per iteration on the parameters:
+            # a weakly seen parameter must not leap onto a plateau such as Tc → 0.
+            largest = float(np.max(np.abs(step[:n_free]), initial=0.0))
+            if largest > 1.0:
+                step = step / largest
+            trial = project(z + step)
+            step = np.asarray(trial - z)
             value, r_trial = cost(trial)
             if value < current:
                 decrease = (current - value) / max(current, 1e-300)
@@ -209,59 +382,95 @@ def fit(
                 decrease = 0.0
                 step = np.zeros_like(step)
                 break
+        if progress is not None:
+            progress(FitProgress("lm", iterations, current, damping))
         if decrease < tolerance or np.max(np.abs(step)) < math.sqrt(tolerance):
             converged = True
             break
     if not math.isfinite(current):
         raise FitError("the fit diverged (non-finite loss)")
 
-    jac = np.asarray(linearize_jit(z)[0])
-    m, p = jac.shape
+    return _summarise(z, r, current, np.asarray(linearize_jit(z)[0]), unpack,
+                      segs=segs, records_free=free, coordinates=coordinates, method=method,
+                      coulomb_smoothing=coulomb_smoothing, iterations=iterations,
+                      converged=converged, identifiability_tolerance=identifiability_tolerance)
+
+
+def _summarise(z, r, loss, jac_z, unpack, *, segs, records_free, coordinates,
+               method, coulomb_smoothing, iterations, converged,
+               identifiability_tolerance) -> FitResult:
+    free = records_free
+    n_free = len(free)
+    m, p = jac_z.shape
+    zp = np.asarray(z)[:n_free]
+    params, starts = unpack(z)
+    values = [float(getattr(params, name)) for name in free]
+    at_bound = tuple(name for name, c, v in zip(free, coordinates, zp, strict=True)
+                     if v <= c.lower or v >= c.upper)
+    # Jacobian columns and covariances in log-parameter (and state) units.
+    scale = np.ones(p)
+    scale[:n_free] = [c.dz_dlog(v) if v > 0 else 1.0
+                      for c, v in zip(coordinates, values, strict=True)]
+    jac = jac_z * scale
+    interior = [i for i, name in enumerate(free) if name not in at_bound]
+    keep_columns = interior + list(range(n_free, p))
+    jac_kept = jac[:, keep_columns]
+
     # Each (record, channel) block of residuals has its own noise level in normalised
-    # units, so the covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ.
+    # units, so the covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ over
+    # all rows (continuity included) and the meat over the data rows only.
     rn = np.asarray(r)
-    bounds = np.cumsum([0] + [n for y in (y for _, y, _ in data) for n in (y.shape[1],) * 2])
-    inflate = m / max(m - p, 1)
-    meat = np.zeros((p, p))
-    for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
-        block = jac[start:stop]
+    sizes = [seg.samples for seg in segs for _ in range(2)]
+    edges = np.cumsum([0] + sizes)
+    inflate = edges[-1] / max(edges[-1] - len(keep_columns), 1)
+    meat = np.zeros((len(keep_columns),) * 2)
+    for start, stop in zip(edges[:-1], edges[1:], strict=True):
+        block = jac_kept[start:stop]
         meat += inflate * float(np.mean(rn[start:stop] ** 2)) * (block.T @ block)
-    ident = _identifiability(jac[:, :n_free], free, identifiability_tolerance)
-    _, s, vt = np.linalg.svd(jac, full_matrices=False)
-    keep = s > identifiability_tolerance * s[0]
+    ident = _identifiability(jac[:edges[-1], interior], tuple(free[i] for i in interior),
+                             identifiability_tolerance)
+    _, s, vt = np.linalg.svd(jac_kept, full_matrices=False)
+    keep = s > identifiability_tolerance * s[0] if s.size else s > 0
     inv = (vt[keep].T / s[keep] ** 2) @ vt[keep]
-    covariance = inv @ meat @ inv
+    kept_cov = inv @ meat @ inv
+    covariance = np.zeros((p, p))
+    covariance[np.ix_(keep_columns, keep_columns)] = kept_cov
     std_log = np.sqrt(np.clip(np.diag(covariance), 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         correlation = covariance / np.outer(std_log, std_log)
-    params, x0s = unpack(z)
+
     unidentified = {name for combo in ident.unidentifiable for name, e in combo.items()
                     if abs(e) > 0.1}
     std: dict[str, float | None] = {}
     ci95: dict[str, tuple[float, float] | None] = {}
     for name in PARAM_NAMES:
-        if name in free and name not in unidentified:
+        if name in free and name not in unidentified and name not in at_bound:
             i = free.index(name)
-            value = float(getattr(params, name))
-            std[name] = value * float(std_log[i])
-            ci95[name] = (value * math.exp(-Z95 * std_log[i]), value * math.exp(Z95 * std_log[i]))
+            value, spread = values[i], float(std_log[i])
+            std[name] = value * spread
+            if coordinates[i].log:
+                ci95[name] = (value * math.exp(-Z95 * spread), value * math.exp(Z95 * spread))
+            else:  # normal, cut at the bounds
+                unit = coordinates[i].unit
+                ci95[name] = (max(value * (1 - Z95 * spread), unit * coordinates[i].lower),
+                              min(value * (1 + Z95 * spread), unit * coordinates[i].upper))
         else:
             std[name], ci95[name] = None, None
-    fits, states = [], []
-    for (u, y, dt), x0 in zip(data, x0s, strict=True):
-        traj = simulate(params, u, dt=dt, x0=x0, method=method)
-        states.append(np.asarray(traj.x))
-        fits.append({"theta": float(fit_percent(y[0], traj.theta)),
-                     "alpha": float(fit_percent(y[1], traj.alpha))})
+    scores = [_free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
+                        coulomb_smoothing) for seg, x0 in zip(segs, starts, strict=True)]
+    states, fits, white = (list(column) for column in zip(*scores, strict=True))
     return FitResult(
         params=jax.tree.map(lambda v: float(v), params), free=free, std=std, ci95=ci95,
-        covariance=covariance, correlation=correlation,
-        x0=[np.asarray(x) for x in x0s], states=states, fit_percent=fits, loss=current,
-        iterations=iterations, converged=converged, identifiability=ident,
+        at_bound=at_bound, covariance=covariance, correlation=correlation,
+        x0=[np.asarray(x[0]) for x in starts], states=states, fit_percent=fits,
+        whiteness=white, loss=loss, iterations=iterations, converged=converged,
+        segments=[int(seg.u.shape[0]) for seg in segs], identifiability=ident,
     )
 
 
 def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -> Identifiability:
+    if not free:
+        return Identifiability(np.zeros(0), 1.0, tolerance, [])
     norms = np.linalg.norm(jac, axis=0)
     if np.any(norms == 0):
         zero = [free[i] for i in np.flatnonzero(norms == 0)]
@@ -275,3 +484,54 @@ def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -
         combos.append({name: round(float(e), 3) for name, e in zip(free, v, strict=True)
                        if abs(e) > 1e-3})
     return Identifiability(s, condition, tolerance, combos)
+
+
+class Comparison(NamedTuple):
+    """:func:`compare`'s scores of fixed parameters on records: per record the estimated
+    initial state ``x0`` (4,), the simulated ``states`` (N, 4), ``fit_percent`` and
+    ``whiteness`` per channel (θ, α)."""
+
+    x0: list[np.ndarray]
+    states: list[np.ndarray]
+    fit_percent: list[dict[str, float]]
+    whiteness: list[dict[str, WhitenessTest]]
+
+
+def compare(
+    experiments: Any,
+    params: Params,
+    *,
+    method: str = "zoh",
+    estimate_x0: bool = True,
+    coulomb_smoothing: float = COULOMB_SMOOTHING,
+) -> Comparison:
+    """Score ``params`` on records it was not fitted to, as MATLAB ``compare`` does: each
+    record simulated open-loop from its logged voltage, from an initial state estimated on
+    that record (``estimate_x0``, the parameters held fixed) or from rest at its first
+    measured angles."""
+    records = _records(experiments)
+    if estimate_x0:
+        result = fit(records, params, free=(), method=method, warm_start_steps=0,
+                     coulomb_smoothing=coulomb_smoothing)
+        return Comparison(result.x0, result.states, result.fit_percent, result.whiteness)
+    x0s, scores = [], []
+    for record in records:
+        y = np.stack([np.asarray(record.theta, float), np.asarray(record.alpha, float)])
+        x0s.append(np.array([y[0, 0], y[1, 0], 0.0, 0.0]))
+        scores.append(_free_run(params, np.asarray(record.u, float), y, float(record.dt),
+                                x0s[-1], method, coulomb_smoothing))
+    states, fits, white = (list(column) for column in zip(*scores, strict=True))
+    return Comparison(x0s, states, fits, white)
+
+
+def _free_run(params, u, y, dt, x0, method, coulomb_smoothing):
+    """Simulate one record from ``x0``; its states (N, 4), FIT % and residual whiteness."""
+    traj = simulate(params, u, dt=dt, x0=x0, method=method,
+                    coulomb_smoothing=coulomb_smoothing)
+    x = np.asarray(traj.x)
+    y = np.asarray(y)
+    fits = {"theta": float(fit_percent(y[0], x[:, 0])),
+            "alpha": float(fit_percent(y[1], x[:, 1]))}
+    white = {c: whiteness(y[i] - x[:, i], lags=min(25, y.shape[1] - 3))
+             for i, c in enumerate(("theta", "alpha"))}
+    return x, fits, white

@@ -16,8 +16,10 @@ def test_fit_command_end_to_end(tmp_path, capsys):
     status = main(["fit", str(DATA / "quanser2010_prbs.csv"), "--init", "quanser2010",
                    "--set", "Ks=0.8,Jl=0.0025,Km=0.01", "--validate",
                    str(DATA / "quanser2010_square.csv"), "--out", str(out)])
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert status == 0
+    assert "Levenberg-Marquardt   1: loss" in captured.err  # progress, one line per iteration
     assert "95 % interval" in printed and "true" in printed and "converged" in printed
     result = json.loads((out / "result.json").read_text())
     truth = json.loads((DATA / "quanser2010_prbs.csv.json").read_text())["params"]
@@ -30,6 +32,9 @@ def test_fit_command_end_to_end(tmp_path, capsys):
     assert result["fit_percent"]["theta"] > 99 and result["validation_fit_percent"]["alpha"] > 95
     assert result["converged"] and result["identifiability"]["ok"]
     assert len(result["x0"]) == 1 and len(result["x0"][0]) == 4
+    assert set(result["whiteness"][0]) == {"theta", "alpha"}
+    assert 0 <= result["whiteness"][0]["alpha"]["p_value"] <= 1
+    assert result["segments"] == [1] and result["at_bound"] == []
     fitted = sysid.load_params(out / "params.json")  # usable as --params / --init
     assert abs(fitted.Ks / truth["Ks"] - 1) < 0.01
     assert (out / "fit.png").read_bytes()[:4] == b"\x89PNG"
@@ -50,13 +55,33 @@ def test_fit_warns_about_an_unidentifiable_combination(tmp_path, capsys):
     assert result["params"]["Rm"]["ci95"] is None
 
 
+def test_fit_with_bounds_and_segments(tmp_path, capsys):
+    out = tmp_path / "f"
+    status = main(["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
+                   "--set", "Ks=1.0", "--bounds", "Ks=0.5:1.1,Jl=:0.01", "--segment", "1",
+                   "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert status == 0
+    assert "Ks ended at its bound" in printed and "(at bound)" in printed
+    result = json.loads((out / "result.json").read_text())
+    assert result["at_bound"] == ["Ks"] and result["params"]["Ks"]["value"] == pytest.approx(1.1)
+    assert result["params"]["Ks"]["ci95"] is None and result["params"]["Jl"]["ci95"]
+    assert result["segments"] == [10]  # the 10 s log in 1 s segments
+
+
 @pytest.mark.parametrize(
     "extra, fragment",
     [(["--free", "Ks,Kx"], "unknown parameter 'Kx'"),
      (["--init", "nope"], "--init: unknown parameter set 'nope'"),
      (["--columns", "t=time"], "column 'time (t)' is missing"),
      (["--units", "grad"], "invalid choice: 'grad'"),
-     (["--validate", "missing.csv"], "missing.csv: file not found")],
+     (["--validate", "missing.csv"], "missing.csv: file not found"),
+     (["--bounds", "Ks=1"], "expected NAME=LO:HI"),
+     (["--bounds", "Rm=1:3"], "'Rm' is not among --free"),
+     (["--bounds", "Ks=a:3"], "lower bound 'a' is not a number"),
+     (["--bounds", "Ks=2:3"], "outside its bounds"),
+     (["--segment", "-1"], "--segment must be a positive number"),
+     (["--continuity", "nan"], "--continuity must be a finite weight")],
 )
 def test_fit_bad_input(tmp_path, capsys, extra, fragment):
     args = ["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
