@@ -20,6 +20,7 @@ data cannot separate (MODEL.md §7).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -109,7 +110,6 @@ class _Segmented(NamedTuple):
 
     u: jnp.ndarray          # (count, length + 1) V; the extra sample reaches the next start
     y: jnp.ndarray          # (2, count, length) rad
-    valid: np.ndarray       # indices into the (count * length,) flattened samples, no padding
     scale: jnp.ndarray      # (2, 1) channel spread of θ, α
     state_scale: jnp.ndarray  # (4,) for the continuity residual
     starts: np.ndarray      # (count, 4) starting guesses of the segment states
@@ -136,7 +136,6 @@ def _segment(record, segment_duration: float | None) -> _Segmented:
     count = max(1, math.ceil(n / length))
     length = math.ceil(n / count)  # equal segments, at most count - 1 padded samples
     index = np.minimum(np.arange(count)[:, None] * length + np.arange(length + 1), n - 1)
-    valid = np.flatnonzero(np.arange(count)[:, None] * length + np.arange(length) < n)
     # Rates by central differences over ±10 ms: a start for the segment states and a scale.
     half = max(1, int(round(0.01 / dt)))
     padded = np.pad(y, ((0, 0), (half, half)), mode="edge")
@@ -147,7 +146,7 @@ def _segment(record, segment_duration: float | None) -> _Segmented:
     angle_scale = np.where(angle_scale > 0, angle_scale, 1.0)
     rate_scale = np.where(rate_scale > 0, rate_scale, 1.0)
     return _Segmented(
-        u=jnp.asarray(u[index]), y=jnp.asarray(y[:, index[:, :length]]), valid=valid,
+        u=jnp.asarray(u[index]), y=jnp.asarray(y[:, index[:, :length]]),
         scale=jnp.asarray(angle_scale[:, None]),
         state_scale=jnp.asarray(np.concatenate([angle_scale, rate_scale])),
         starts=starts, dt=dt, samples=n, u_full=jnp.asarray(u), y_full=jnp.asarray(y),
@@ -167,9 +166,6 @@ class _Coordinate(NamedTuple):
     unit: float
     lower: float
     upper: float
-
-    def value(self, z):
-        return jnp.exp(z) if self.log else self.unit * z
 
     def of(self, value: float) -> float:
         return math.log(value) if self.log else value / self.unit
@@ -203,6 +199,60 @@ def _coordinates(free, init, bounds) -> list[_Coordinate]:
             coordinates.append(_Coordinate(True, 1.0, math.log(low) if low > 0 else -math.inf,
                                            math.log(high) if math.isfinite(high) else math.inf))
     return coordinates
+
+
+class _Problem(NamedTuple):
+    """The static structure of one fit (hashable, so the compiled residuals are reused by
+    later fits of the same shape)."""
+
+    free: tuple[str, ...]
+    log: tuple[bool, ...]
+    layout: tuple[tuple[int, int], ...]  # per record: offset of its states in z, count
+    shapes: tuple[tuple[int, int, int], ...]  # per record: segments, length, samples
+    first_fixed: bool
+    method: str
+    coulomb_smoothing: float
+
+
+def _unpack(z, init, units, data, problem: _Problem):
+    params = init.replace(**{name: jnp.exp(z[i]) if log else units[i] * z[i]
+                             for i, (name, log) in enumerate(zip(problem.free, problem.log,
+                                                                 strict=True))})
+    starts = []
+    for (_, _, _, _, rest, _), (at, count) in zip(data, problem.layout, strict=True):
+        states = z[at: at + 4 * count].reshape(count, 4)
+        starts.append(jnp.concatenate([rest[None], states]) if problem.first_fixed else states)
+    return params, starts
+
+
+@functools.partial(jax.jit, static_argnames="problem")
+def _residuals(z, init, units, data, weight, problem: _Problem):
+    """Normalised data residuals, then continuity residuals, and whether all went well."""
+    params, starts = _unpack(z, init, units, data, problem)
+    data_parts, link_parts, ok = [], [], True
+    for (u, y, scale, state_scale, _, dt), x0, (count, length, samples) in zip(
+            data, starts, problem.shapes, strict=True):
+        _, x, status = simulate_with_status(
+            params, u, x0=x0, dt=dt, method=problem.method, autodiff="forward",
+            coulomb_smoothing=problem.coulomb_smoothing)
+        ok = ok & jnp.all(status == 0)
+        valid = np.flatnonzero(np.arange(count * length) < samples)
+        for c in range(2):
+            data_parts.append(((x[:, :-1, c] - y[c]) / scale[c]).ravel()[valid])
+        if count > 1:
+            link_parts.append(weight * ((x[:-1, -1, :] - x0[1:]) / state_scale).ravel())
+    return jnp.concatenate(data_parts + link_parts), ok
+
+
+@functools.partial(jax.jit, static_argnames="problem")
+def _linearize(z, init, units, data, weight, problem: _Problem):
+    """Jacobian of the residuals (forward mode: one tangent per unknown through the
+    simulator gives it whole), with the residuals and the status as aux."""
+    def with_aux(q):
+        r, ok = _residuals(q, init, units, data, weight, problem)
+        return r, (r, ok)
+
+    return jax.jacfwd(with_aux, has_aux=True)(z)
 
 
 def fit(
@@ -275,43 +325,24 @@ def fit(
         count = seg.u.shape[0] - (1 if first_fixed else 0)
         layout.append((offset, count))
         offset += 4 * count
-    rest = [jnp.array([seg.starts[0, 0], seg.starts[0, 1], 0.0, 0.0]) for seg in segs]
+    problem = _Problem(
+        free=free, log=tuple(c.log for c in coordinates), layout=tuple(layout),
+        shapes=tuple((seg.u.shape[0], seg.y.shape[2], seg.samples) for seg in segs),
+        first_fixed=first_fixed, method=method, coulomb_smoothing=float(coulomb_smoothing))
+    units = jnp.asarray([c.unit for c in coordinates], dtype=float)
+    data = tuple((seg.u, seg.y, seg.scale, seg.state_scale,
+                  jnp.array([seg.starts[0, 0], seg.starts[0, 1], 0.0, 0.0]),
+                  jnp.asarray(seg.dt)) for seg in segs)
+    weight = jnp.asarray(float(continuity_weight))
 
     def unpack(z):
-        params = init.replace(**{name: c.value(z[i])
-                                 for i, (name, c) in enumerate(zip(free, coordinates,
-                                                                   strict=True))})
-        starts = []
-        for seg_rest, (at, count) in zip(rest, layout, strict=True):
-            states = z[at: at + 4 * count].reshape(count, 4)
-            starts.append(jnp.concatenate([seg_rest[None], states]) if first_fixed else states)
-        return params, starts
+        return _unpack(z, init, units, data, problem)
 
-    def residuals(z):
-        """Normalised data residuals, then continuity residuals, and whether all went well."""
-        params, starts = unpack(z)
-        data_parts, link_parts, ok = [], [], True
-        for seg, x0 in zip(segs, starts, strict=True):
-            _, x, status = simulate_with_status(
-                params, seg.u, x0=x0, dt=seg.dt, method=method, autodiff="forward",
-                coulomb_smoothing=coulomb_smoothing)
-            ok = ok & jnp.all(status == 0)
-            for c in range(2):
-                error = ((x[:, :-1, c] - seg.y[c]) / seg.scale[c]).ravel()
-                data_parts.append(error[seg.valid])
-            if x0.shape[0] > 1:
-                jump = (x[:-1, -1, :] - x0[1:]) / seg.state_scale
-                link_parts.append(continuity_weight * jump.ravel())
-        return jnp.concatenate(data_parts + link_parts), ok
+    def linearize_jit(z):
+        return _linearize(z, init, units, data, weight, problem)
 
-    residuals_jit = jax.jit(residuals)
-
-    def residuals_with_aux(q):
-        r, ok = residuals(q)
-        return r, (r, ok)
-
-    # Forward mode: one tangent per unknown through the simulator gives the whole Jacobian.
-    linearize_jit = jax.jit(jax.jacfwd(residuals_with_aux, has_aux=True))
+    def residuals_jit(z):
+        return _residuals(z, init, units, data, weight, problem)
 
     def cost(z):
         r, ok = residuals_jit(z)
