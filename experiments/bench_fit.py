@@ -5,7 +5,8 @@ same model for every tool (the linear flexible joint, free Ks, Jl, Km, Kt in log
 initial state), the same start (×0.7, ×1.5, ×1.3, ×0.8 of the truth):
 
 - ``sysid.fit`` (exact ZOH model, and the nonlinear ODE model), compile time apart;
-- scipy ``least_squares`` (trust-region reflective, finite-difference Jacobian) over
+- scipy ``least_squares`` (trust-region reflective, finite-difference Jacobian with a
+  1e-6 relative step, tolerances 1e-12) over
   ``solve_ivp`` (RK45, ``max_step`` = dt so no input switch is skipped);
 - jax-sysid 1.1's continuous-time model (L-BFGS through diffrax, Tsit5 at dt). jax-sysid
   pins jax ≤ 0.4.31, so it runs in its own interpreter (``--jax-sysid-python``, a venv with
@@ -112,7 +113,10 @@ def bench_scipy(truth, record) -> dict:
     z0 = np.concatenate([np.log([float(getattr(start, n)) for n in FREE]),
                          [y[0, 0], y[1, 0], 0.0, 0.0]])
     t0 = time.perf_counter()
-    solution = least_squares(residuals, z0, method="trf", x_scale="jac")
+    # The defaults stop far from the optimum here (finite differences of an adaptive solver
+    # are noisy); a relative step of 1e-6 and tight tolerances are what it takes.
+    solution = least_squares(residuals, z0, method="trf", diff_step=1e-6, ftol=1e-12,
+                             xtol=1e-12, gtol=1e-12)
     seconds = time.perf_counter() - t0
     values = {name: math.exp(v) for name, v in zip(FREE, solution.x[:4], strict=True)}
     return {"seconds": seconds, "compile_seconds": 0.0, "error": worst_error(values, truth),
