@@ -422,17 +422,16 @@ def fit(
         raise FitError("the fit diverged (non-finite loss)")
 
     return _summarise(z, r, current, np.asarray(linearize_jit(z)[0]), unpack,
-                      segs=segs, records_free=free, coordinates=coordinates, method=method,
+                      segs=segs, free=free, coordinates=coordinates, method=method,
                       coulomb_smoothing=coulomb_smoothing, iterations=iterations,
                       converged=converged, identifiability_tolerance=identifiability_tolerance)
 
 
-def _summarise(z, r, loss, jac_z, unpack, *, segs, records_free, coordinates,
+def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                method, coulomb_smoothing, iterations, converged,
                identifiability_tolerance) -> FitResult:
-    free = records_free
     n_free = len(free)
-    m, p = jac_z.shape
+    p = jac_z.shape[1]
     zp = np.asarray(z)[:n_free]
     params, starts = unpack(z)
     values = [float(getattr(params, name)) for name in free]
