@@ -5,8 +5,23 @@ Importing the package changes no global JAX setting. Identification needs float6
 does this itself).
 """
 
+from . import analysis as analysis
 from . import data as data
 from . import signals as signals
+from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse
+from .analysis import FrequencyResponse as FrequencyResponse
+from .analysis import NonlinearDeparture as NonlinearDeparture
+from .analysis import Resonances as Resonances
+from .analysis import StepMetrics as StepMetrics
+from .analysis import StepResponse as StepResponse
+from .analysis import empirical_frequency_response as empirical_frequency_response
+from .analysis import frequency_response as frequency_response
+from .analysis import nonlinear_departure as nonlinear_departure
+from .analysis import resonances as resonances
+from .analysis import step_metrics as step_metrics
+from .analysis import step_response as step_response
+from .analysis import to_control as to_control
+from .analysis import zeros as zeros
 from .data import DataError as DataError
 from .data import Experiment as Experiment
 from .data import load_experiment as load_experiment

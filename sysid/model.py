@@ -182,6 +182,8 @@ class Modes(eqx.Module):
     """Modal summary of the linear model (MODEL.md §3); leading axes follow the parameter batch.
 
     - ``poles`` (..., 4) complex [1/s], sorted by real part (slowest first);
+    - ``pole_hz`` (..., 4): |λ|/2π of each pole; ``pole_damping`` (..., 4): −Re λ/|λ|
+      (1 for a stable real pole, NaN for λ ≈ 0);
     - ``free_free_hz``: (1/2π)·√(Ks (Jh+Jl)/(Jh Jl)), the thesis's ft (springs only);
     - ``hub_fixed_hz``: (1/2π)·√(Ks/Jl), the arm mode with the hub held still;
     - ``oscillatory_hz``: |λ|/2π of the least-damped complex pole pair of A (NaN if none);
@@ -189,6 +191,8 @@ class Modes(eqx.Module):
     """
 
     poles: np.ndarray
+    pole_hz: np.ndarray
+    pole_damping: np.ndarray
     free_free_hz: np.ndarray
     hub_fixed_hz: np.ndarray
     oscillatory_hz: np.ndarray
@@ -213,8 +217,13 @@ def modes(params: Params, *, gravity: bool = True) -> Modes:
     omega_best = np.take_along_axis(magnitude, best, -1)[..., 0]
     has_pair = np.isfinite(zeta_best)
     jh, jl, ks = (np.asarray(v, dtype=float) for v in (params.Jh, params.Jl, params.Ks))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tiny = 1e-9 * np.max(magnitude, axis=-1, keepdims=True)
+        pole_damping = np.where(magnitude > tiny, -poles.real / magnitude, np.nan)
     return Modes(
         poles=poles,
+        pole_hz=magnitude / (2 * np.pi),
+        pole_damping=pole_damping,
         free_free_hz=np.sqrt(ks * (jh + jl) / (jh * jl)) / (2 * np.pi),
         hub_fixed_hz=np.sqrt(ks / jl) / (2 * np.pi),
         oscillatory_hz=np.where(has_pair, omega_best / (2 * np.pi), np.nan),
