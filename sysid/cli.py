@@ -136,6 +136,37 @@ def _build_parser() -> argparse.ArgumentParser:
                      "each from its own estimated initial state)")
     fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
     fit.add_argument("--force", action="store_true", help="replace an existing output folder")
+
+    ana = commands.add_parser(
+        "analyze", help="modal table, resonances and step metrics of a parameter set",
+        description="Print the poles, natural frequencies and damping (MODEL.md section 3), "
+        "the resonances, and the metrics of a voltage step from the hanging rest; optionally "
+        "write them as JSON and draw Bode, pole-zero and step-response figures.",
+    )
+    ana.set_defaults(handler=_analyze, prog=ana.prog)
+    ana.add_argument("--params", required=True, metavar="SET|PATH.json",
+                     help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
+    ana.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override parameters (SI)")
+    ana.add_argument("--step", type=float, default=1.0, metavar="VOLTS",
+                     help="step height in V (default %(default)g)")
+    ana.add_argument("--duration", type=float, metavar="S",
+                     help="step record length in s (default: 8 time constants of the slowest "
+                     "non-zero pole, 1 to 20 s)")
+    ana.add_argument("--dt", type=float, default=0.002, metavar="S",
+                     help="sample time of the step simulation (default %(default)g s)")
+    ana.add_argument("--method", choices=METHODS, default="zoh",
+                     help="step on the linear model (zoh, default) or the nonlinear one (ode)")
+    ana.add_argument("--band", type=float, default=0.02, metavar="FRACTION",
+                     help="settling band as a fraction of the step (default %(default)g)")
+    ana.add_argument("--no-gravity", action="store_true",
+                     help="linearise assuming g = 0, as the thesis does (default: about the "
+                     "hanging rest, with gravity)")
+    ana.add_argument("--json", metavar="FILE.json", help="write the results as JSON")
+    ana.add_argument("--plots", metavar="DIR",
+                     help="write bode.png, pole_zero.png and step.png into DIR (created if "
+                     "missing)")
+    ana.add_argument("--force", action="store_true", help="overwrite existing output files")
     return parser
 
 
@@ -178,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         return err.status
 
 
-_NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt")
+_NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt",
+                    "--step", "--band")
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
@@ -448,6 +480,156 @@ def _write_fit(out: Path, result, records, validation, args, *, title: str) -> N
     finally:
         if staging.exists():
             shutil.rmtree(staging)
+
+
+# --- analyze ---------------------------------------------------------------------------------
+
+_PLOT_FILES = ("bode.png", "pole_zero.png", "step.png")
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    import json
+
+    from . import analysis
+
+    params, label = _parameters(args.params, args.set)
+    if not (math.isfinite(args.step) and args.step != 0):
+        raise CommandError(f"--step must be a non-zero, finite number of volts, got {args.step:g}")
+    if not 0 < args.band < 1:
+        raise CommandError(f"--band must be a fraction between 0 and 1, got {args.band:g}")
+    gravity = not args.no_gravity
+    duration = (analysis.default_duration(params, gravity=gravity) if args.duration is None
+                else args.duration)
+    _record_length(duration, args.dt)
+    json_path = _output_path(args.json, "--json", force=args.force) if args.json else None
+    plot_dir = _plot_folder(args.plots, force=args.force) if args.plots else None
+
+    modal = sysid.modes(params, gravity=gravity)
+    b_v, b_emf = sysid.motor_gains(params)
+    speed_gain = float(b_v / (params.Beq + b_emf))
+    critical = float(sysid.critical_voltage(params))
+    res = analysis.resonances(params, gravity=gravity)
+    try:
+        step = analysis.step_response(params, volts=args.step, duration=duration, dt=args.dt,
+                                      method=args.method, band=args.band)
+    except sysid.SimulationError as err:
+        raise CommandError(f"step simulation failed: {err}", status=1) from None
+
+    _print_analysis(label, gravity, modal, speed_gain, critical, res, step)
+    document = {
+        "params": label, "gravity": gravity,
+        "poles": [[float(p.real), float(p.imag)] for p in modal.poles],
+        "frequencies_hz": {"free_free": float(modal.free_free_hz),
+                           "hub_fixed": float(modal.hub_fixed_hz),
+                           "oscillatory": _finite_or_none(float(modal.oscillatory_hz))},
+        "damping_ratio": _finite_or_none(float(modal.damping_ratio)),
+        "dc_speed_gain": speed_gain,
+        "critical_voltage": _finite_or_none(critical),
+        "resonances": {name: {"resonance_hz": r.resonance_hz.tolist(),
+                              "peak_gain": r.peak_gain.tolist(),
+                              "antiresonance_hz": r.antiresonance_hz.tolist()}
+                       for name, r in res.items()},
+        "step": {name: m.to_dict() for name, m in step.metrics.items()},
+        "step_volts": args.step, "step_method": args.method, "step_duration": duration,
+        "dt": args.dt, "band": args.band, "sysid_version": sysid.__version__,
+    }
+    written = []
+    if json_path is not None:
+        _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(document, indent=2)
+                                                             + "\n"))
+        written.append(str(json_path))
+    if plot_dir is not None:
+        from .plots import plot_bode, plot_pole_zero, plot_step
+
+        omega = 2 * np.pi * np.geomspace(0.1, 100.0, 800)
+        linearisation = "hanging rest" if gravity else "g = 0"
+        bode = {f"{label} ({linearisation})": analysis.frequency_response(params, omega,
+                                                                          gravity=gravity)}
+        plot_dir.mkdir(exist_ok=True)
+        _atomic_write(plot_dir / "bode.png", lambda tmp: plot_bode(bode, tmp, title=label))
+        _atomic_write(plot_dir / "pole_zero.png", lambda tmp: plot_pole_zero(
+            modal.poles, analysis.zeros(params, gravity=gravity), tmp,
+            title=f"{label}: poles and zeros ({linearisation})"))
+        _atomic_write(plot_dir / "step.png", lambda tmp: plot_step(
+            step, tmp, title=f"{label}: {args.step:g} V step ({args.method})"))
+        written.append(f"{plot_dir}/{{{','.join(_PLOT_FILES)}}}")
+    if written:
+        print("wrote " + " and ".join(written))
+    return 0
+
+
+def _plot_folder(text: str, *, force: bool) -> Path:
+    folder = Path(text)
+    if folder.exists() and not folder.is_dir():
+        raise CommandError(f"--plots {text}: is a file, not a folder")
+    if not folder.parent.is_dir():
+        raise CommandError(f"--plots {text}: folder {str(folder.parent)!r} does not exist")
+    if not force:
+        present = [name for name in _PLOT_FILES if (folder / name).exists()]
+        if present:
+            raise CommandError(f"--plots {text}: {present[0]} exists (pass --force to "
+                               "overwrite it)")
+    writable = folder if folder.is_dir() else folder.parent
+    if not os.access(writable, os.W_OK | os.X_OK):
+        raise CommandError(f"--plots {text}: folder {str(writable)!r} is not writable")
+    return folder
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path`` and rename it into place."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as err:
+        raise CommandError(f"cannot write {path} ({err.strerror})", status=1) from None
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def _print_analysis(label, gravity, modal, speed_gain, critical, res, step) -> None:
+    where = "about the hanging rest" if gravity else "assuming g = 0"
+    print(f"{label}: linear model {where}")
+    print(f"  {'pole [1/s]':<28}{'f [Hz]':>10}{'zeta':>10}")
+    for pole, hz, zeta in zip(modal.poles, modal.pole_hz, modal.pole_damping, strict=True):
+        if pole.imag < -1e-9:
+            continue
+        text = (f"{pole.real:.6g} ± {abs(pole.imag):.6g}j" if pole.imag > 1e-9
+                else f"{pole.real:.6g}")
+        damping = f"{zeta:.5f}" if math.isfinite(zeta) else "-"
+        print(f"  {text:<28}{hz:>10.5f}{damping:>10}")
+    oscillatory = (f"{float(modal.oscillatory_hz):.5f} Hz (zeta {float(modal.damping_ratio):.5f})"
+                   if math.isfinite(float(modal.oscillatory_hz)) else "none")
+    print(f"  natural frequencies: free-free {float(modal.free_free_hz):.5f} Hz, hub held "
+          f"{float(modal.hub_fixed_hz):.5f} Hz, oscillatory pair {oscillatory}")
+    print(f"  steady hub speed gain bV/Beff = {speed_gain:.6g} rad/s per V")
+    if math.isfinite(critical):
+        print(f"  no static equilibrium above {critical:.6g} V (the arm goes over the top)")
+    for name, r in res.items():
+        peaks = ", ".join(f"{f:.4f} Hz ({20 * math.log10(g):.1f} dB)"
+                          for f, g in zip(r.resonance_hz, r.peak_gain, strict=True)) or "none"
+        notches = ", ".join(f"{f:.4f} Hz" for f in r.antiresonance_hz) or "none"
+        print(f"  V -> {name}: resonance {peaks}; anti-resonance {notches}")
+    seconds = float(step.trajectory.t[-1])
+    print(f"{step.volts:g} V step from rest ({step.method}, {seconds:g} s), angles in deg:")
+    print(f"  {'output':<8}{'final':>10}{'peak':>10}{'t_peak':>9}{'rise':>9}{'settle':>9}"
+          f"{'overshoot':>11}")
+    for name, m in step.metrics.items():
+        def cell(v, width, scale=1.0, unit=""):
+            return f"{v * scale:>{width}.4g}{unit}" if math.isfinite(v) else f"{'-':>{width}}"
+        overshoot = (cell(m.overshoot_pct, 10, 1, "%") if math.isfinite(m.overshoot_pct)
+                     else cell(m.overshoot_pct, 11))
+        line = (f"  {name:<8}{cell(m.final, 10, 180 / math.pi)}{cell(m.peak, 10, 180 / math.pi)}"
+                f"{cell(m.peak_time, 9)}{cell(m.rise_time, 9)}{cell(m.settling_time, 9)}"
+                f"{overshoot}")
+        if m.note:
+            line += f"  ({m.note})"
+        print(line)
 
 
 def _check_sensor_options(args: argparse.Namespace, n: int) -> None:

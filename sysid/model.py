@@ -237,7 +237,8 @@ def critical_voltage(params: Params) -> Array:
     At rest the hub torque bV·V must be carried by gravity: sin(θ+α) = bV V/(m g h) ≤ 1.
     """
     b_v, _ = motor_gains(params)
-    return jnp.asarray(params.m) * params.g * params.h / b_v
+    weight = jnp.asarray(params.m) * params.g * params.h
+    return jnp.where(weight > 0, weight / b_v, jnp.inf)
 
 
 def static_equilibrium(params: Params, voltage: ArrayLike) -> Array:

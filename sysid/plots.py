@@ -82,3 +82,110 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
     if title is not None:
         fig.suptitle(title)
     fig.savefig(path, format="png", dpi=100)
+
+
+_OUTPUT_LABELS = {"theta": "V → hub θ", "alpha": "V → deflection α", "tip": "V → tip θ + α"}
+
+
+def plot_bode(models, path: str | os.PathLike, *, measured=None, coherence_floor: float = 0.8,
+              title: str | None = None) -> None:
+    """Write a PNG Bode plot: magnitude [dB] and phase [deg] of V → θ, α and tip.
+
+    ``models`` maps a label to a :class:`~sysid.analysis.FrequencyResponse` (unbatched);
+    ``measured`` is an optional :class:`~sysid.analysis.EmpiricalFrequencyResponse` drawn
+    as dots, faded where its coherence is below ``coherence_floor``, with the coherence in
+    a third row.
+    """
+    rows = 3 if measured is not None else 2
+    fig = Figure(figsize=(13.0, 2.6 * rows + 1.0), layout="constrained")
+    axes = fig.subplots(rows, 3, sharex=True, squeeze=False)
+    for col, name in enumerate(("theta", "alpha", "tip")):
+        ax_mag, ax_phase = axes[0, col], axes[1, col]
+        if measured is not None:
+            k = measured.outputs.index(name)
+            f = np.asarray(measured.frequency_hz)
+            h = np.asarray(measured.response[:, k])
+            good = np.asarray(measured.coherence[:, k]) >= coherence_floor
+            for mask, alpha, label in ((good, 0.9, "measured (H1)"),
+                                       (~good, 0.15, None)):
+                ax_mag.semilogx(f[mask], 20 * np.log10(np.abs(h[mask])), ".", ms=3,
+                                color="0.3", alpha=alpha, label=label)
+                ax_phase.semilogx(f[mask], np.degrees(np.angle(h[mask])), ".", ms=3,
+                                  color="0.3", alpha=alpha)
+            axes[2, col].semilogx(f, measured.coherence[:, k], color="0.3")
+            axes[2, col].axhline(coherence_floor, color="tab:red", lw=0.8, ls=":")
+            axes[2, col].set_ylim(0, 1.05)
+            axes[2, col].set_ylabel("coherence")
+        for label, response in models.items():
+            k = response.outputs.index(name)
+            f = np.asarray(response.frequency_hz)
+            ax_mag.semilogx(f, np.asarray(response.magnitude_db[:, k]), label=label)
+            phase = np.asarray(response.phase_deg[:, k])
+            if measured is not None:  # wrap like the measured dots
+                phase = (phase + 180.0) % 360.0 - 180.0
+            ax_phase.semilogx(f, phase)
+        ax_mag.set_title(_OUTPUT_LABELS[name])
+        ax_mag.set_ylabel("magnitude [dB rad/V]")
+        ax_phase.set_ylabel("phase [deg]")
+        axes[-1, col].set_xlabel("frequency [Hz]")
+        for ax in axes[:, col]:
+            ax.grid(True, which="both", alpha=0.3)
+    axes[0, 0].legend(loc="best", fontsize="small")
+    if title is not None:
+        fig.suptitle(title)
+    fig.savefig(path, format="png", dpi=90)
+
+
+def plot_pole_zero(poles, zeros, path: str | os.PathLike, *, title: str | None = None) -> None:
+    """Write a PNG pole-zero map: ``poles`` (n,) complex as crosses, ``zeros`` a dict output
+    name → complex array as circles, one colour per output."""
+    fig = Figure(figsize=(6.5, 5.5), layout="constrained")
+    ax = fig.subplots()
+    poles = np.asarray(poles)
+    ax.plot(poles.real, poles.imag, "x", ms=10, mew=2, color="k", label="poles")
+    for (name, z), colour in zip(zeros.items(), ("tab:blue", "tab:red", "tab:green"),
+                                 strict=False):
+        z = np.asarray(z)
+        if z.size:
+            ax.plot(z.real, z.imag, "o", ms=9, mfc="none", mew=1.5, color=colour,
+                    label=f"zeros of {_OUTPUT_LABELS.get(name, name)}")
+    ax.axhline(0, color="0.5", lw=0.8)
+    ax.axvline(0, color="0.5", lw=0.8)
+    ax.set_xlabel("Re s [1/s]")
+    ax.set_ylabel("Im s [rad/s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    if title is not None:
+        ax.set_title(title)
+    fig.savefig(path, format="png", dpi=90)
+
+
+def plot_step(response, path: str | os.PathLike, *, title: str | None = None) -> None:
+    """Write a PNG of a :class:`~sysid.analysis.StepResponse`: θ and tip, and α [deg], with
+    each settled output's final value, settling band and settling time marked."""
+    traj = response.trajectory
+    t = np.asarray(traj.t)
+    fig = Figure(figsize=(8.0, 6.0), layout="constrained")
+    ax_angle, ax_alpha = fig.subplots(2, 1, sharex=True)
+    lines = {"theta": (ax_angle, np.asarray(traj.theta), "tab:blue"),
+             "tip": (ax_angle, np.asarray(traj.tip), "tab:green"),
+             "alpha": (ax_alpha, np.asarray(traj.alpha), "tab:red")}
+    for name, (ax, y, colour) in lines.items():
+        m = response.metrics[name]
+        label = _OUTPUT_LABELS[name].split("→ ")[1]
+        if m.settles:
+            label += f" (settles {m.settling_time:.3f} s)"
+        else:
+            label += " (does not settle)"
+        ax.plot(t, np.degrees(y), color=colour, label=label)
+        if m.settles:
+            ax.axhline(np.degrees(m.final), color=colour, lw=0.6, ls=":")
+            ax.axvline(m.settling_time, color=colour, lw=0.8, ls="--")
+    ax_angle.set_ylabel("angle [deg]")
+    ax_alpha.set_ylabel("deflection α [deg]")
+    ax_alpha.set_xlabel("time t [s]")
+    for ax in (ax_angle, ax_alpha):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize="small")
+    fig.suptitle(title or f"{response.volts:g} V step ({response.method})")
+    fig.savefig(path, format="png", dpi=90)

@@ -33,3 +33,18 @@ def test_core_and_cli_import_without_matplotlib_or_global_side_effects():
             "assert not any(m.startswith('matplotlib') for m in sys.modules), 'matplotlib'; "
             "assert not jax.config.jax_enable_x64, 'import sysid enabled float64'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_bode_with_a_measured_response_and_pole_zero_map(tmp_path):
+    from sysid import analysis
+    from sysid.plots import plot_bode, plot_pole_zero
+
+    params = sysid.load_params("quanser2010")
+    u = sysid.signals.prbs(4096, 0.002, seed=1)
+    traj = sysid.simulate(params, u, dt=0.002)
+    measured = analysis.empirical_frequency_response(traj, segment_length=1024)
+    model = analysis.frequency_response(params, 2 * np.pi * measured.frequency_hz, dt=0.002)
+    plot_bode({"model": model}, tmp_path / "bode.png", measured=measured, title="t")
+    plot_pole_zero(sysid.modes(params).poles, analysis.zeros(params), tmp_path / "pz.png")
+    for name in ("bode.png", "pz.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
