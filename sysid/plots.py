@@ -1,7 +1,8 @@
 """Figures of simulated or logged records (matplotlib; kept out of the core package import).
 
 Uses matplotlib's object API (`matplotlib.figure.Figure` rendered by Agg), so no display
-and no pyplot state are involved.
+and no pyplot state are involved. Each function writes a PNG to a path or a binary file
+object, at ``dpi`` dots per inch.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from matplotlib.figure import Figure
 from .simulate import Trajectory
 
 
-def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | None = None
-                    ) -> None:
+def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | None = None,
+                    dpi: int = 100) -> None:
     """Write a PNG of an unbatched trajectory to ``path``.
 
     Three panels over t [s]: the held voltage u [V]; hub angle θ and tip angle θ + α [deg];
@@ -46,11 +47,11 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
         ax.grid(True, alpha=0.3)
     if title is not None:
         fig.suptitle(title)
-    fig.savefig(path, format="png", dpi=100)
+    fig.savefig(path, format="png", dpi=dpi)
 
 
-def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None
-             ) -> None:
+def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None,
+             dpi: int = 100) -> None:
     """Write a PNG laying fitted responses over measured ones, with residuals.
 
     ``records`` have ``t``, ``theta``, ``alpha`` (N,) [s, rad]; ``predictions`` are the
@@ -81,14 +82,14 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
             ax.grid(True, alpha=0.3)
     if title is not None:
         fig.suptitle(title)
-    fig.savefig(path, format="png", dpi=100)
+    fig.savefig(path, format="png", dpi=dpi)
 
 
 _OUTPUT_LABELS = {"theta": "V → hub θ", "alpha": "V → deflection α", "tip": "V → tip θ + α"}
 
 
 def plot_bode(models, path: str | os.PathLike, *, measured=None, coherence_floor: float = 0.8,
-              title: str | None = None) -> None:
+              title: str | None = None, dpi: int = 90) -> None:
     """Write a PNG Bode plot: magnitude [dB] and phase [deg] of V → θ, α and tip.
 
     ``models`` maps a label to a :class:`~sysid.analysis.FrequencyResponse` (unbatched);
@@ -133,10 +134,11 @@ def plot_bode(models, path: str | os.PathLike, *, measured=None, coherence_floor
     axes[0, 0].legend(loc="best", fontsize="small")
     if title is not None:
         fig.suptitle(title)
-    fig.savefig(path, format="png", dpi=90)
+    fig.savefig(path, format="png", dpi=dpi)
 
 
-def plot_pole_zero(poles, zeros, path: str | os.PathLike, *, title: str | None = None) -> None:
+def plot_pole_zero(poles, zeros, path: str | os.PathLike, *, title: str | None = None,
+                   dpi: int = 90) -> None:
     """Write a PNG pole-zero map: ``poles`` (n,) complex as crosses, ``zeros`` a dict output
     name → complex array as circles, one colour per output."""
     fig = Figure(figsize=(6.5, 5.5), layout="constrained")
@@ -157,10 +159,11 @@ def plot_pole_zero(poles, zeros, path: str | os.PathLike, *, title: str | None =
     ax.legend(loc="best", fontsize="small")
     if title is not None:
         ax.set_title(title)
-    fig.savefig(path, format="png", dpi=90)
+    fig.savefig(path, format="png", dpi=dpi)
 
 
-def plot_step(response, path: str | os.PathLike, *, title: str | None = None) -> None:
+def plot_step(response, path: str | os.PathLike, *, title: str | None = None,
+              dpi: int = 90) -> None:
     """Write a PNG of a :class:`~sysid.analysis.StepResponse`: θ and tip, and α [deg], with
     each settled output's final value, settling band and settling time marked."""
     traj = response.trajectory
@@ -188,4 +191,4 @@ def plot_step(response, path: str | os.PathLike, *, title: str | None = None) ->
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize="small")
     fig.suptitle(title or f"{response.volts:g} V step ({response.method})")
-    fig.savefig(path, format="png", dpi=90)
+    fig.savefig(path, format="png", dpi=dpi)
