@@ -1,7 +1,8 @@
 """Output-error grey-box fitting of the physical parameters, with uncertainty.
 
-:func:`fit` estimates the free parameters (kept positive by a log reparameterisation, and
-inside optional bounds by a smooth squashing of that log) and each record's initial state,
+:func:`fit` estimates the free parameters (kept positive by a log reparameterisation, or on
+a linear scale with a lower bound 0 for Beq, Bl and Tc, and inside optional bounds by
+projection) and each record's initial state,
 from one or several records sharing the parameters. It minimises the per-channel normalised
 output error of θ and α: a short optax Adam warm start, then Levenberg–Marquardt on the exact
 Jacobian (forward-mode autodiff through the simulator), stopping on convergence.
