@@ -6,7 +6,9 @@ does this itself).
 """
 
 from . import analysis as analysis
+from . import control as control
 from . import data as data
+from . import shaping as shaping
 from . import signals as signals
 from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse
 from .analysis import FrequencyResponse as FrequencyResponse
@@ -22,6 +24,11 @@ from .analysis import step_metrics as step_metrics
 from .analysis import step_response as step_response
 from .analysis import to_control as to_control
 from .analysis import zeros as zeros
+from .control import ClosedLoop as ClosedLoop
+from .control import LoopMetrics as LoopMetrics
+from .control import TuneResult as TuneResult
+from .control import closed_loop as closed_loop
+from .control import tune as tune
 from .data import DataError as DataError
 from .data import Experiment as Experiment
 from .data import load_experiment as load_experiment
@@ -62,6 +69,8 @@ from .params import ParamsError as ParamsError
 from .params import load_params as load_params
 from .params import save_params as save_params
 from .params import spring_stiffness as spring_stiffness
+from .shaping import Shaper as Shaper
+from .shaping import ShaperDesign as ShaperDesign
 from .signals import SignalError as SignalError
 from .simulate import SimulationError as SimulationError
 from .simulate import Trajectory as Trajectory

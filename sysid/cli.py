@@ -23,7 +23,7 @@ import numpy as np
 
 import sysid
 
-from . import data, signals
+from . import control, data, signals
 from .params import ParamsError, validate
 from .simulate import METHODS, Trajectory
 
@@ -167,6 +167,44 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="write bode.png, pole_zero.png and step.png into DIR (created if "
                      "missing)")
     ana.add_argument("--force", action="store_true", help="overwrite existing output files")
+
+    tun = commands.add_parser(
+        "tune", help="tune full-state feedback gains (and a shaper) by gradient descent",
+        description="Tune K of u = K (x_ref - x) for the fastest tip settling (2 %%) after a "
+        "hub step, on the loop as the rig runs it (sampled, zero-order hold, clipped "
+        "voltage), with max |alpha|, tip overshoot and a stability margin as constraints; "
+        "with --robust, for every sample of a parameter grid at once. Prints the design "
+        "against the LQR baseline (Q = diag(170, 50, 0.2, 2), R = 1).",
+    )
+    tun.set_defaults(handler=_tune, prog=tun.prog)
+    tun.add_argument("--params", required=True, metavar="SET|PATH.json",
+                     help="a named parameter set or a JSON file (e.g. a fit's params.json)")
+    tun.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override parameters (SI)")
+    tun.add_argument("--step-deg", type=float, default=20.0, metavar="DEG",
+                     help="hub reference step in degrees (default %(default)g)")
+    tun.add_argument("--dt", type=float, default=0.002, metavar="S",
+                     help="controller sample time (default %(default)g s)")
+    tun.add_argument("--vmax", type=float, default=10.0, metavar="VOLTS",
+                     help="voltage limit (default %(default)g V)")
+    tun.add_argument("--robust", metavar="NAME=FRACTION[,NAME=FRACTION]",
+                     help="design for each parameter anywhere within +-FRACTION of its value "
+                     "(the 3^n grid {1-f, 1, 1+f}), e.g. Ks=0.2,Jl=0.2")
+    tun.add_argument("--shaper", choices=("none", "zv", "zvd", "ei", "robust"), default="none",
+                     help="shape the reference: zv/zvd/ei on the LQR loop's oscillatory mode, "
+                     "held while K is tuned; robust: a shaper co-designed with K (default "
+                     "none)")
+    tun.add_argument("--max-alpha-deg", type=float, default=3.0, metavar="DEG",
+                     help="limit on max |alpha| (default %(default)g deg)")
+    tun.add_argument("--max-overshoot-pct", type=float, default=2.0, metavar="PCT",
+                     help="limit on the tip overshoot (default %(default)g %%)")
+    tun.add_argument("--horizon", type=float, default=1.5, metavar="S",
+                     help="simulated time after the step (default %(default)g s)")
+    tun.add_argument("--velocity", choices=control.VELOCITIES, default="exact",
+                     help="rates fed back: exact, or the rig's 50 Hz dirty derivative")
+    tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
+    tun.add_argument("--plot", metavar="FILE.png", help="write the closed-loop responses")
+    tun.add_argument("--force", action="store_true", help="overwrite existing output files")
     return parser
 
 
@@ -210,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 _NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt",
-                    "--step", "--band")
+                    "--step", "--band", "--step-deg", "--vmax", "--max-alpha-deg",
+                    "--max-overshoot-pct", "--horizon")
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
@@ -630,6 +669,163 @@ def _print_analysis(label, gravity, modal, speed_gain, critical, res, step) -> N
         if m.note:
             line += f"  ({m.note})"
         print(line)
+
+
+# --- tune ------------------------------------------------------------------------------------
+
+
+def _spreads(text: str) -> dict[str, float]:
+    """``Ks=0.2,Jl=0.2`` → {"Ks": 0.2, "Jl": 0.2}, each a fraction in (0, 1)."""
+    spreads: dict[str, float] = {}
+    for item in text.split(","):
+        name, sep, value = (part.strip() for part in item.partition("="))
+        if not sep or not name:
+            raise CommandError(f"--robust {text!r}: expected NAME=FRACTION, got {item!r}")
+        if name not in sysid.PARAM_NAMES:
+            raise CommandError(f"--robust {text!r}: unknown parameter {name!r}")
+        try:
+            fraction = float(value)
+        except ValueError:
+            raise CommandError(f"--robust {name}: {value!r} is not a number") from None
+        if not 0 < fraction < 1:
+            raise CommandError(f"--robust {name}: the spread must be a fraction between 0 and "
+                               f"1, got {value}")
+        spreads[name] = fraction
+    return spreads
+
+
+def _check_positive(value: float, flag: str, unit: str) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise CommandError(f"{flag} must be a positive, finite number of {unit}, got {value:g}")
+
+
+def _loop_mode(params: sysid.Params, gains: np.ndarray) -> tuple[float, float]:
+    """(ωn [rad/s], ζ) of the least-damped complex pole pair of A − B K."""
+    lin = sysid.linear_model(params)
+    poles = np.linalg.eigvals(np.asarray(lin.A) - np.asarray(lin.B) @ gains[None, :])
+    pairs = poles[poles.imag > 1e-9]
+    if pairs.size == 0:
+        raise CommandError("the LQR loop has no oscillatory mode to shape (use --shaper none)",
+                           status=1)
+    pair = pairs[np.argmin(-pairs.real / np.abs(pairs))]
+    return float(abs(pair)), float(-pair.real / abs(pair))
+
+
+def _tune(args: argparse.Namespace) -> int:
+    import json
+
+    from . import shaping
+
+    params, label = _parameters(args.params, args.set)
+    if not (math.isfinite(args.step_deg) and args.step_deg != 0):
+        raise CommandError(f"--step-deg must be a non-zero, finite number of degrees, got "
+                           f"{args.step_deg:g}")
+    _check_positive(args.dt, "--dt", "seconds")
+    _check_positive(args.vmax, "--vmax", "volts")
+    _check_positive(args.max_alpha_deg, "--max-alpha-deg", "degrees")
+    _check_positive(args.max_overshoot_pct, "--max-overshoot-pct", "percent")
+    _check_positive(args.horizon, "--horizon", "seconds")
+    if args.horizon < 20 * args.dt:
+        raise CommandError(f"--horizon {args.horizon:g} s is shorter than 20 samples of --dt")
+    spreads = _spreads(args.robust) if args.robust else None
+    json_path = _output_path(args.json, "--json", force=args.force) if args.json else None
+    plot_path = _output_path(args.plot, "--plot", force=args.force) if args.plot else None
+    if json_path and plot_path and os.path.realpath(json_path) == os.path.realpath(plot_path):
+        raise CommandError(f"--plot {args.plot}: is the same file as --json")
+
+    samples = control.grid_samples(params, spreads) if spreads else None
+    k_lqr = control.lqr(params)
+    shaper = None
+    if args.shaper != "none":
+        wn, zeta = _loop_mode(params, k_lqr)
+        make = {"zv": shaping.zv, "zvd": shaping.zvd, "ei": shaping.ei,
+                "robust": shaping.zv}[args.shaper]
+        shaper = make(wn, zeta)
+    step = math.radians(args.step_deg)
+
+    def show(report):
+        state = "met" if report["met"] else "missed"
+        print(f"  settling target {report['target']:.4f} s {state} (measured "
+              f"{report['settling']:.4f} s, {report['evaluations']} evaluations)",
+              file=sys.stderr, flush=True)
+
+    where = f"over the {len(np.atleast_1d(samples.Ks))} samples of {args.robust}" if spreads \
+        else "on the nominal model"
+    print(f"tuning {label} {where}: {args.step_deg:g} deg step, dt = {args.dt:g} s, "
+          f"|u| <= {args.vmax:g} V, |alpha| <= {args.max_alpha_deg:g} deg, overshoot <= "
+          f"{args.max_overshoot_pct:g} %", file=sys.stderr, flush=True)
+    try:
+        result = control.tune(params, samples=samples, step=step, dt=args.dt, vmax=args.vmax,
+                              horizon=args.horizon, max_alpha_deg=args.max_alpha_deg,
+                              max_overshoot_pct=args.max_overshoot_pct,
+                              velocity=args.velocity, shaper=shaper,
+                              co_design=args.shaper == "robust", progress=show)
+    except sysid.SimulationError as err:
+        raise CommandError(f"closed-loop simulation failed: {err}", status=1) from None
+
+    _print_tuning(result, spreads is not None)
+    document = {
+        "K": [float(v) for v in result.gains], "law": "u = K (x_ref - x)",
+        "dt": args.dt, "vmax": args.vmax,
+        "shaper": None if result.shaper is None else result.shaper.to_dict(),
+        "metrics": result.metrics.to_dict(),
+        "worst_case": None if result.worst_case is None else result.worst_case.to_dict(),
+        "baseline_lqr": {"K": [float(v) for v in result.baseline_gains],
+                         "metrics": result.baseline_metrics.to_dict(),
+                         "worst_case": None if result.baseline_worst_case is None
+                         else result.baseline_worst_case.to_dict()},
+        "feasible": result.feasible, "step_deg": args.step_deg, "velocity": args.velocity,
+        "robust": spreads, "limits": {"max_alpha_deg": args.max_alpha_deg,
+                                      "max_overshoot_pct": args.max_overshoot_pct},
+        "params": label, "seconds": result.seconds, "sysid_version": sysid.__version__,
+    }
+    written = []
+    if json_path is not None:
+        _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(document, indent=2)
+                                                             + "\n"))
+        written.append(str(json_path))
+    if plot_path is not None:
+        from .plots import plot_closed_loop
+
+        evaluate = samples if samples is not None else params
+        loops = {
+            name: control.closed_loop(
+                evaluate, gains,
+                control.step_reference(step, args.horizon, args.dt, shaper=sh),
+                dt=args.dt, vmax=args.vmax, velocity=args.velocity)
+            for name, gains, sh in (("LQR", result.baseline_gains, shaper),
+                                    ("tuned", result.gains, result.shaper))}
+        _atomic_write(plot_path, lambda tmp: plot_closed_loop(
+            loops, tmp, title=f"{label}: {args.step_deg:g} deg step, {where}"))
+        written.append(str(plot_path))
+    if written:
+        print("wrote " + " and ".join(written))
+    return 0
+
+
+def _print_tuning(result, robust: bool) -> None:
+    def row(name, gains, m):
+        settle = (f"{float(m.tip_settling_s):.4f}" if math.isfinite(float(m.tip_settling_s))
+                  else "none")
+        return (f"  {name:<16}{settle:>11}{float(m.tip_overshoot_pct):>12.2f}"
+                f"{float(m.max_alpha_deg):>12.3f}{float(m.max_voltage):>9.3f}   K = ["
+                + ", ".join(f"{v:.5g}" for v in gains) + "]")
+
+    print(f"  {'design':<16}{'settle [s]':>11}{'overshoot %':>12}{'|alpha| deg':>12}"
+          f"{'|u| [V]':>9}")
+    print(row("LQR", result.baseline_gains, result.baseline_metrics))
+    print(row("tuned", result.gains, result.metrics))
+    if robust:
+        print(row("LQR, worst", result.baseline_gains, result.baseline_worst_case))
+        print(row("tuned, worst", result.gains, result.worst_case))
+    if result.shaper is not None:
+        sh = result.shaper
+        print(f"  shaper {sh.name or ''}: amplitudes "
+              + ", ".join(f"{a:.4f}" for a in np.asarray(sh.amplitudes)) + " at "
+              + ", ".join(f"{t:.4f}" for t in np.asarray(sh.times)) + " s")
+    verdict = "meets" if result.feasible else "does NOT meet"
+    print(f"  the design {verdict} the constraints; {result.evaluations} gradient "
+          f"evaluations in {result.seconds:.1f} s")
 
 
 def _check_sensor_options(args: argparse.Namespace, n: int) -> None:

@@ -32,6 +32,7 @@ from jax.typing import ArrayLike
 from .analysis import step_metrics
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
 from .params import Params
+from .shaping import Shaper, shape_command
 from .simulate import SimulationError, discretize
 
 PLANTS = ("linear", "nonlinear")
@@ -222,9 +223,11 @@ def closed_loop(
     return ClosedLoop(t=t, reference=jnp.broadcast_to(reference, u.shape), x=x, u=u)
 
 
-def step_reference(step: float, duration: float, dt: float) -> np.ndarray:
-    """A hub reference stepping to ``step`` rad at t = 0, ``round(duration/dt) + 1`` samples."""
-    return np.full(int(round(duration / dt)) + 1, float(step))
+def step_reference(step: float, duration: float, dt: float, *, shaper=None) -> Array:
+    """A hub reference stepping to ``step`` rad at t = 0, ``round(duration/dt) + 1`` samples,
+    shaped by a :class:`~sysid.shaping.Shaper` when given (the shaped command is exact for
+    impulse times on the sample grid; see :func:`~sysid.shaping.shape_command`)."""
+    return _step_reference(float(step), int(round(duration / dt)) + 1, dt, shaper)
 
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -341,21 +344,11 @@ def grid_samples(params: Params, spreads: dict[str, float], *, levels: int = 3) 
     return params.replace(**dict(zip(spreads, mesh, strict=True)))
 
 
-def shaped_reference(step: ArrayLike, t: ArrayLike, shaper=None) -> Array:
-    """The step reference ``step``·Σ Aᵢ H(t − tᵢ) sampled at ``t`` (N,) [s], shape (..., N).
-
-    Each impulse's step is ramped linearly over the sample interval that contains tᵢ, so the
-    reference is continuous (and differentiable) in the impulse times; on the sample grid it
-    is the exact shaped step. ``shaper`` None gives the plain step.
-    """
-    t = jnp.asarray(t)
-    step = jnp.asarray(step)
-    if shaper is None:
-        return jnp.broadcast_to(step[..., None], step.shape + t.shape)
-    dt = t[1] - t[0]
-    a, times = jnp.asarray(shaper.amplitudes), jnp.asarray(shaper.times)
-    ramps = jnp.clip((t[None, :] - times[:, None]) / dt + 1.0, 0.0, 1.0)
-    return step[..., None] * jnp.sum(a[:, None] * ramps, axis=0)
+def _step_reference(step, n: int, dt: float, shaper) -> Array:
+    """The hub reference: a step of ``step`` rad at t = 0 over ``n`` samples, shaped by
+    :func:`~sysid.shaping.shape_command` when ``shaper`` is given."""
+    command = jnp.full(n, step)
+    return command if shaper is None else shape_command(shaper, command, dt=dt, length=n)
 
 
 class TuneResult(NamedTuple):
@@ -407,11 +400,6 @@ def _unpack(z, scale, base_shaper, co_design: bool, n_impulses: int):
     return gains, (amplitudes, jnp.concatenate([jnp.zeros(1, gaps.dtype), jnp.cumsum(gaps)]))
 
 
-class _Impulses(NamedTuple):
-    amplitudes: Array
-    times: Array
-
-
 @functools.partial(jax.jit, static_argnames=("n", "dt", "vmax", "velocity", "co_design",
                                              "n_impulses"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
@@ -422,7 +410,7 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
     def loss(z):
         gains, sh = _unpack(z, scale, base_shaper, co_design, n_impulses)
         t = jnp.arange(n) * dt
-        reference = shaped_reference(step, t, None if sh is None else _Impulses(*sh))
+        reference = _step_reference(step, n, dt, None if sh is None else Shaper(*sh))
         x, u, _, _ = _loop(design_set, gains, reference, jnp.zeros(4, reference.dtype), dt=dt,
                            vmax=vmax, plant="linear", velocity=velocity, filter_hz=50.0,
                            filter_zeta=0.9, substeps=1, rtol=1e-6, atol=1e-9,
@@ -513,7 +501,6 @@ def tune(
     design_set = params if samples is None else samples
     design_set = jax.tree.map(lambda v: jnp.atleast_1d(jnp.asarray(v, float)), design_set)
     n = int(round(horizon / dt)) + 1
-    t = jnp.arange(n) * dt
     k0 = lqr(params) if init is None else np.asarray(init, float)
     if k0.shape != (4,):
         raise ValueError(f"init must be 4 gains, got shape {k0.shape}")
@@ -529,19 +516,19 @@ def tune(
     history: list = []
 
     def metrics_of(gains, sh, where):
-        ref = shaped_reference(step, t, sh)
+        ref = _step_reference(step, n, dt, sh)
         return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax,
                                         velocity=velocity), band=band)
 
     def search(z, base_shaper, design_co):
         nonlocal evaluations
         n_imp = 0 if base_shaper is None else int(np.asarray(base_shaper.amplitudes).size)
-        fixed = None if base_shaper is None else _Impulses(
-            jnp.asarray(base_shaper.amplitudes), jnp.asarray(base_shaper.times))
+        fixed = None if base_shaper is None else (jnp.asarray(base_shaper.amplitudes),
+                                                  jnp.asarray(base_shaper.times))
 
         def decode(zz):
             gains, sh = _unpack(jnp.asarray(zz), scale, fixed, design_co, n_imp)
-            return np.asarray(gains), None if sh is None else _Impulses(*map(np.asarray, sh))
+            return np.asarray(gains), None if sh is None else Shaper(*map(np.asarray, sh))
 
         def f(zz, target):
             nonlocal evaluations
@@ -607,8 +594,8 @@ def tune(
     gains = np.asarray(gains, float)
     result_shaper = shaper
     if impulses is not None and co_design:
-        result_shaper = type(shaper)(np.asarray(impulses.amplitudes, float),
-                                     np.asarray(impulses.times, float), name="co-designed")
+        result_shaper = Shaper(np.asarray(impulses.amplitudes, float),
+                               np.asarray(impulses.times, float), name="co-designed")
 
     nominal = metrics_of(gains, result_shaper, params)
     base_nominal = metrics_of(k0, shaper, params)

@@ -433,3 +433,26 @@ def synthesize(params: Params, commanded: np.ndarray, *, dt: float,
         angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
     t = dt * np.arange(u.shape[0])
     return Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)
+
+
+SHIPPED_LOGS: tuple[str, ...] = ("quanser2010_prbs.csv", "quanser2010_square.csv",
+                                 "quanser2010_chirp.csv", "thesis_vertical_prbs.csv")
+"""The synthetic logs the project ships (``data/`` of the repository; installed with the
+package under ``<prefix>/share/sysid/data``)."""
+
+
+def shipped_log(name: str) -> Path:
+    """The path of one of :data:`SHIPPED_LOGS`: the repository's ``data/`` folder when sysid
+    runs from a checkout, else the copy installed under ``<sys.prefix>/share/sysid/data``."""
+    import sys
+
+    if name not in SHIPPED_LOGS:
+        raise ValueError(f"unknown shipped log {name!r}; the shipped logs are "
+                         f"{', '.join(SHIPPED_LOGS)}")
+    places = [Path(__file__).resolve().parents[1] / "data",
+              Path(sys.prefix) / "share" / "sysid" / "data"]
+    for folder in places:
+        if (folder / name).is_file():
+            return folder / name
+    raise FileNotFoundError(f"shipped log {name} is not installed (looked in "
+                            f"{', '.join(str(p) for p in places)})")

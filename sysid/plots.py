@@ -192,3 +192,41 @@ def plot_step(response, path: str | os.PathLike, *, title: str | None = None,
         ax.legend(loc="best", fontsize="small")
     fig.suptitle(title or f"{response.volts:g} V step ({response.method})")
     fig.savefig(path, format="png", dpi=dpi)
+
+
+def plot_closed_loop(loops, path: str | os.PathLike, *, title: str | None = None,
+                     dpi: int = 90) -> None:
+    """Write a PNG of closed-loop step responses: tip and reference [deg], α [deg] and u [V].
+
+    ``loops`` maps a label to a :class:`~sysid.control.ClosedLoop`; a batched one (parameter
+    samples) is drawn as thin lines of one colour, its first record labelled.
+    """
+    fig = Figure(figsize=(8.5, 7.5), layout="constrained")
+    ax_tip, ax_alpha, ax_u = fig.subplots(3, 1, sharex=True)
+    colours = ("0.45", "tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange")
+    for (label, loop), colour in zip(loops.items(), colours, strict=False):
+        t = np.asarray(loop.t)
+        tip = np.degrees(np.asarray(loop.tip)).reshape(-1, t.size)
+        alpha = np.degrees(np.asarray(loop.alpha)).reshape(-1, t.size)
+        u = np.asarray(loop.u).reshape(-1, t.size)
+        ref = np.degrees(np.asarray(loop.reference)).reshape(-1, t.size)
+        width = 1.6 if tip.shape[0] == 1 else 0.8
+        for i in range(tip.shape[0]):
+            name = label if i == 0 else None
+            ax_tip.plot(t, tip[i], color=colour, lw=width, label=name)
+            ax_alpha.plot(t, alpha[i], color=colour, lw=width, label=name)
+            ax_u.step(t, u[i], where="post", color=colour, lw=width, label=name)
+        ax_tip.plot(t, ref[0], ":", color=colour, lw=1.0)
+    final = float(np.degrees(np.asarray(next(iter(loops.values())).reference).ravel()[-1]))
+    for level in (0.98, 1.02):
+        ax_tip.axhline(level * final, color="k", lw=0.5, ls="--")
+    ax_tip.set_ylabel("tip θ + α [deg]\n(dotted: reference)")
+    ax_alpha.set_ylabel("deflection α [deg]")
+    ax_u.set_ylabel("voltage u [V]")
+    ax_u.set_xlabel("time t [s]")
+    for ax in (ax_tip, ax_alpha, ax_u):
+        ax.grid(True, alpha=0.3)
+    ax_tip.legend(loc="lower right", fontsize="small")
+    if title is not None:
+        fig.suptitle(title)
+    fig.savefig(path, format="png", dpi=dpi)

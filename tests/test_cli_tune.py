@@ -1,0 +1,68 @@
+"""The `sysid tune` command: JSON schema, the targets through the CLI, bad input."""
+
+import json
+
+import pytest
+
+from sysid.cli import main
+
+
+def test_tune_nominal_json_and_plot(tmp_path, capsys):
+    out, fig = tmp_path / "t.json", tmp_path / "t.png"
+    assert main(["tune", "--params", "quanser2010", "--json", str(out), "--plot",
+                 str(fig)]) == 0
+    captured = capsys.readouterr()
+    assert "settling target" in captured.err  # progress
+    assert "LQR" in captured.out and "tuned" in captured.out and "meets" in captured.out
+    doc = json.loads(out.read_text())
+    assert set(doc) >= {"K", "law", "dt", "vmax", "shaper", "metrics", "worst_case",
+                        "baseline_lqr"}
+    assert doc["law"] == "u = K (x_ref - x)" and len(doc["K"]) == 4
+    assert doc["dt"] == 0.002 and doc["vmax"] == 10.0
+    assert doc["shaper"] is None and doc["worst_case"] is None
+    m = doc["metrics"]
+    assert set(m) == {"tip_settling_s", "tip_overshoot_pct", "max_alpha_deg", "max_voltage"}
+    assert m["tip_settling_s"] <= 0.25 and m["tip_overshoot_pct"] <= 2.0
+    assert m["max_alpha_deg"] <= 3.0 and m["max_voltage"] <= 10.0
+    assert doc["baseline_lqr"]["K"] == pytest.approx([13.038405, -26.663931, 1.0225408,
+                                                      -0.452919], rel=1e-6)
+    assert doc["baseline_lqr"]["metrics"]["tip_settling_s"] == pytest.approx(0.374, abs=0.005)
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert main(["tune", "--params", "quanser2010", "--json", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_tune_robust_with_a_fixed_shaper(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert main(["tune", "--params", "quanser2010", "--robust", "Ks=0.2,Jl=0.2",
+                 "--max-overshoot-pct", "2.5", "--shaper", "zv", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["robust"] == {"Ks": 0.2, "Jl": 0.2}
+    w = doc["worst_case"]
+    assert w["tip_settling_s"] <= 0.50 and w["tip_overshoot_pct"] <= 2.5
+    assert w["max_alpha_deg"] <= 3.0
+    assert doc["baseline_lqr"]["worst_case"]["tip_settling_s"] > 0.6
+    sh = doc["shaper"]
+    assert len(sh["amplitudes"]) == 2 and sum(sh["amplitudes"]) == pytest.approx(1.0)
+    assert sh["times"][0] == 0.0 and sh["duration"] > 0
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--robust", "Ks"], "--robust"),
+    (["--robust", "Kx=0.2"], "unknown parameter"),
+    (["--robust", "Ks=1.5"], "fraction"),
+    (["--robust", "Ks=abc"], "not a number"),
+    (["--step-deg", "0"], "--step-deg"),
+    (["--dt", "0"], "--dt"),
+    (["--vmax", "-3"], "--vmax"),
+    (["--max-alpha-deg", "nan"], "--max-alpha-deg"),
+    (["--horizon", "0.01"], "--horizon"),
+    (["--shaper", "magic"], "--shaper"),
+    (["--set", "Jl=0"], "Jl"),
+    (["--json", "/nonexistent/x.json"], "does not exist"),
+])
+def test_tune_bad_input(args, message, capsys):
+    assert main(["tune", "--params", "quanser2010", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err and "Traceback" not in err
