@@ -230,3 +230,41 @@ def plot_closed_loop(loops, path: str | os.PathLike, *, title: str | None = None
     if title is not None:
         fig.suptitle(title)
     fig.savefig(path, format="png", dpi=dpi)
+
+
+def plot_shaper(shapers, wn: float, zeta: float, path: str | os.PathLike, *,
+                band: tuple[float, float] | None = None, vtol: float | None = None,
+                title: str | None = None, dpi: int = 90) -> None:
+    """Write a PNG of shapers for one mode (``wn`` rad/s, ``zeta``): their impulses against
+    t [s], and their residual vibration V [%] against ω/ωn, with the design ``band`` (ratios)
+    shaded and ``vtol`` (fraction) drawn. ``shapers`` maps a label to a
+    :class:`~sysid.shaping.Shaper`."""
+    from .shaping import sensitivity_curve
+
+    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
+    ax_imp, ax_v = fig.subplots(1, 2, width_ratios=(1, 1.6))
+    for k, (label, shaper) in enumerate(shapers.items()):
+        t = np.asarray(shaper.times, dtype=float)
+        a = np.asarray(shaper.amplitudes, dtype=float)
+        colour = f"C{k}"
+        offset = 0.004 * k * max(float(t[-1]), 1e-3)  # keep coincident stems apart
+        ax_imp.vlines(t + offset, 0, a, color=colour, lw=2)
+        ax_imp.plot(t + offset, a, "o", color=colour, label=label)
+        curve = sensitivity_curve(shaper, wn, zeta, low=0.0, high=2.0, num=801)
+        ax_v.plot(curve.ratio, 100 * curve.vibration, color=colour, label=label)
+    ax_imp.axhline(0, color="0.5", lw=0.8)
+    ax_imp.set_xlabel("impulse time t [s]")
+    ax_imp.set_ylabel("amplitude A")
+    ax_imp.legend(loc="best", fontsize="small")
+    if band is not None:
+        ax_v.axvspan(band[0], band[1], color="tab:green", alpha=0.12, label="design band")
+    if vtol is not None:
+        ax_v.axhline(100 * vtol, color="tab:red", lw=0.8, ls=":", label=f"V = {100 * vtol:g} %")
+    ax_v.set_xlabel("frequency ratio ω/ωn")
+    ax_v.set_ylabel("residual vibration V [%]")
+    ax_v.set_ylim(0, 100)
+    ax_v.legend(loc="upper right", fontsize="small")
+    for ax in (ax_imp, ax_v):
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title or f"shapers for ωn = {wn:.4g} rad/s, ζ = {zeta:.4g}")
+    fig.savefig(path, format="png", dpi=dpi)

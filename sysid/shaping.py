@@ -57,8 +57,8 @@ __all__ = [
     "ShapingError", "arm_mode", "convolve", "damped_period", "design", "draw_params", "ei",
     "ei2",
     "insensitivity", "residual_arm_vibration", "residual_vibration", "robust",
-    "sensitivity_curve", "shape_command", "shortest", "umzv", "vibration_band", "zv", "zvd",
-    "zvdd",
+    "sensitivity_curve", "shape_command", "shortest", "umzv", "vibration_band",
+    "worst_vibration", "zv", "zvd", "zvdd",
 ]
 
 
@@ -701,6 +701,20 @@ def _worst(a, t, bands: _Bands):
     v2c = np.asarray(_v2_curve(a_j, t_j, jnp.asarray(om_p), jnp.asarray(ze_p)))[:k] * _PCT2
     v2c = np.maximum(v2c, v2[rows, cols])
     return cand_om, cand_ze, v2c
+
+
+def worst_vibration(shaper: Shaper, wn: ArrayLike, zeta: ArrayLike = 0.0, *,
+                    band: float = 0.2) -> tuple[float, float]:
+    """The true worst case of V over ω ∈ [1 − band, 1 + band]·ωn of each mode (``wn``,
+    ``zeta`` broadcast; ``band`` 0 for the modes themselves): ``(V, ω where it occurs)``, from
+    the designers' fine grid refined by a parabola at each local maximum."""
+    shaper = _check_shaper(shaper)
+    wn_a, zeta_a = _modes_from(wn, zeta)
+    b = _check_band(band, allow_zero=True)
+    om, _, v2 = _worst(np.asarray(shaper.amplitudes), np.asarray(shaper.times),
+                       _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a))
+    i = int(np.argmax(v2))
+    return math.sqrt(max(float(v2[i]), 0.0) / _PCT2), float(om[i])
 
 
 class _Solve(NamedTuple):
