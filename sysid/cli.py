@@ -202,6 +202,20 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="write the impulses and the vibration curve")
     shp.add_argument("--force", action="store_true", help="overwrite existing output files")
 
+    dem = commands.add_parser(
+        "demo", help="identify -> shape -> tune on a shipped log, with a report",
+        description="On the shipped synthetic log data/quanser2010_prbs.csv: fit Ks, Jl, Km, "
+        "Kt from a start 30-50 %% off (intervals, validation on a second log), design an "
+        "open-loop shaper robust to +-20 %% in Ks and Jl and judge it by the motion of a "
+        "bang-bang move, tune feedback gains with a co-designed reference shaper for the "
+        "worst case over that grid, check the result on the nonlinear plant with the rig's "
+        "filtered velocities, and write figures, report.md and result.json to --out.",
+    )
+    dem.set_defaults(handler=_demo, prog=dem.prog)
+    dem.add_argument("--out", default="sysid-demo", metavar="DIR",
+                     help="output folder (default %(default)s)")
+    dem.add_argument("--force", action="store_true", help="replace an existing output folder")
+
     tun = commands.add_parser(
         "tune", help="tune full-state feedback gains (and a shaper) by gradient descent",
         description="Tune K of u = K (x_ref - x) for the fastest tip settling (2 %%) after a "
@@ -706,6 +720,33 @@ def _print_analysis(label, gravity, modal, speed_gain, critical, res, step) -> N
         print(line)
 
 
+# --- demo ------------------------------------------------------------------------------------
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from . import demo
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {args.out}: is a file, not a folder")
+    if out.exists() and not args.force:
+        raise CommandError(f"--out {args.out}: folder exists (pass --force to replace it)")
+    if not out.parent.is_dir():
+        raise CommandError(f"--out {args.out}: folder {str(out.parent)!r} does not exist")
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        raise CommandError(f"--out {args.out}: folder {str(out.parent)!r} is not writable")
+    try:
+        result = demo.run_into(out, force=args.force,
+                               progress=lambda line: print(line, flush=True))
+    except FileNotFoundError as err:
+        raise CommandError(str(err), status=1) from None
+    except sysid.SimulationError as err:
+        raise CommandError(f"simulation failed: {err}", status=1) from None
+    print(f"done in {result['seconds']:.0f} s: {out}/report.md, result.json and "
+          f"{len(list(out.glob('*.png')))} figures")
+    return 0
+
+
 # --- shape -----------------------------------------------------------------------------------
 
 
@@ -844,18 +885,6 @@ def _check_positive(value: float, flag: str, unit: str) -> None:
         raise CommandError(f"{flag} must be a positive, finite number of {unit}, got {value:g}")
 
 
-def _loop_mode(params: sysid.Params, gains: np.ndarray) -> tuple[float, float]:
-    """(ωn [rad/s], ζ) of the least-damped complex pole pair of A − B K."""
-    lin = sysid.linear_model(params)
-    poles = np.linalg.eigvals(np.asarray(lin.A) - np.asarray(lin.B) @ gains[None, :])
-    pairs = poles[poles.imag > 1e-9]
-    if pairs.size == 0:
-        raise CommandError("the LQR loop has no oscillatory mode to shape (use --shaper none)",
-                           status=1)
-    pair = pairs[np.argmin(-pairs.real / np.abs(pairs))]
-    return float(abs(pair)), float(-pair.real / abs(pair))
-
-
 def _tune(args: argparse.Namespace) -> int:
     import json
 
@@ -882,7 +911,11 @@ def _tune(args: argparse.Namespace) -> int:
     k_lqr = control.lqr(params)
     shaper = None
     if args.shaper != "none":
-        wn, zeta = _loop_mode(params, k_lqr)
+        try:
+            wn, zeta = control.loop_mode(params, k_lqr)
+        except ValueError as err:
+            raise CommandError(f"--shaper {args.shaper}: {err} (use --shaper none)",
+                               status=1) from None
         make = {"zv": shaping.zv, "zvd": shaping.zvd, "ei": shaping.ei,
                 "robust": shaping.zv}[args.shaper]
         shaper = make(wn, zeta)
@@ -908,7 +941,9 @@ def _tune(args: argparse.Namespace) -> int:
     except sysid.SimulationError as err:
         raise CommandError(f"closed-loop simulation failed: {err}", status=1) from None
 
-    _print_tuning(result, spreads is not None)
+    base_label = "LQR" if shaper is None else "LQR + " + ("zv" if args.shaper == "robust"
+                                                          else args.shaper)
+    _print_tuning(result, spreads is not None, base_label)
     document = {
         "K": [float(v) for v in result.gains], "law": "u = K (x_ref - x)",
         "dt": args.dt, "vmax": args.vmax,
@@ -916,6 +951,7 @@ def _tune(args: argparse.Namespace) -> int:
         "metrics": result.metrics.to_dict(),
         "worst_case": None if result.worst_case is None else result.worst_case.to_dict(),
         "baseline_lqr": {"K": [float(v) for v in result.baseline_gains],
+                         "shaper": None if shaper is None else shaper.to_dict(),
                          "metrics": result.baseline_metrics.to_dict(),
                          "worst_case": None if result.baseline_worst_case is None
                          else result.baseline_worst_case.to_dict()},
@@ -948,7 +984,7 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_tuning(result, robust: bool) -> None:
+def _print_tuning(result, robust: bool, baseline: str) -> None:
     def row(name, gains, m):
         settle = (f"{float(m.tip_settling_s):.4f}" if math.isfinite(float(m.tip_settling_s))
                   else "none")
@@ -958,10 +994,10 @@ def _print_tuning(result, robust: bool) -> None:
 
     print(f"  {'design':<16}{'settle [s]':>11}{'overshoot %':>12}{'|alpha| deg':>12}"
           f"{'|u| [V]':>9}")
-    print(row("LQR", result.baseline_gains, result.baseline_metrics))
+    print(row(baseline, result.baseline_gains, result.baseline_metrics))
     print(row("tuned", result.gains, result.metrics))
     if robust:
-        print(row("LQR, worst", result.baseline_gains, result.baseline_worst_case))
+        print(row(f"{baseline}, worst", result.baseline_gains, result.baseline_worst_case))
         print(row("tuned, worst", result.gains, result.worst_case))
     if result.shaper is not None:
         sh = result.shaper

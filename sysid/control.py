@@ -230,6 +230,20 @@ def step_reference(step: float, duration: float, dt: float, *, shaper=None) -> A
     return _step_reference(float(step), int(round(duration / dt)) + 1, dt, shaper)
 
 
+def loop_mode(params: Params, gains: ArrayLike) -> tuple[float, float]:
+    """(ωn [rad/s], ζ) of the least-damped complex pole pair of the continuous loop A − B K
+    (the mode a reference shaper for this loop should cancel); unbatched. ValueError if the
+    loop has no oscillatory pair."""
+    lin = linear_model(params)
+    gains = np.asarray(gains, dtype=float)
+    poles = np.linalg.eigvals(np.asarray(lin.A, float) - np.asarray(lin.B, float) @ gains[None])
+    pairs = poles[poles.imag > 1e-9]
+    if pairs.size == 0:
+        raise ValueError("the closed loop has no oscillatory pole pair to shape")
+    pair = pairs[np.argmin(-pairs.real / np.abs(pairs))]
+    return float(abs(pair)), float(-pair.real / abs(pair))
+
+
 # --- metrics ---------------------------------------------------------------------------------
 
 

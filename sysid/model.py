@@ -149,8 +149,10 @@ def linear_model(params: Params, *, gravity: bool = True) -> LinearModel:
     ]
     shape = jnp.broadcast_shapes(*(jnp.shape(e) for row in rows for e in row))
     A = jnp.stack([jnp.stack([jnp.broadcast_to(e, shape) for e in row], -1) for row in rows], -2)
-    Bcol = jnp.stack([zero, zero, b_v / jh, -b_v / jh], -1)[..., None]
-    Bcol = jnp.broadcast_to(Bcol, shape + (4, 1))
+    shape = jnp.broadcast_shapes(shape, jnp.shape(b_v / jh))
+    A = jnp.broadcast_to(A, shape + (4, 4))
+    Bcol = jnp.stack([jnp.broadcast_to(e, shape) for e in (zero, zero, b_v / jh, -b_v / jh)],
+                     -1)[..., None]
     dtype = A.dtype
     return LinearModel(A=A, B=Bcol, C=jnp.asarray(_C, dtype), D=jnp.zeros((3, 1), dtype))
 

@@ -175,10 +175,9 @@ def test_robust_tuning_over_the_ks_jl_grid_meets_the_targets():
 
 def test_co_designed_shaper_beats_lqr_with_zv_and_zvd_at_once():
     k = control.lqr(Q)
-    lin = sysid.linear_model(Q)
-    poles = np.linalg.eigvals(np.asarray(lin.A) - np.asarray(lin.B) @ k[None, :])
-    pair = poles[np.argmax(poles.imag)]
-    wn, zeta = abs(pair), -pair.real / abs(pair)
+    wn, zeta = control.loop_mode(Q, k)
+    assert wn / (2 * math.pi) == pytest.approx(2.952, abs=1e-3) and zeta == pytest.approx(
+        0.5039, abs=1e-4)
     baselines = {}
     for name, make in (("zv", shaping.zv), ("zvd", shaping.zvd)):
         ref = control.step_reference(STEP, 1.5, DT, shaper=make(wn, zeta))

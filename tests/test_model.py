@@ -273,3 +273,13 @@ def test_static_equilibrium_and_critical_voltage():
     assert np.all(np.isnan(np.asarray(sysid.static_equilibrium(V, 1.2))[:2]))
     assert np.all(np.isnan(np.asarray(sysid.static_equilibrium(Q, 1.0))[:2]))
     np.testing.assert_array_equal(sysid.static_equilibrium(Q, 0.0), np.zeros(4))
+
+
+def test_linear_model_batched_in_a_motor_constant_only():
+    kt = Q.Kt * np.array([0.9, 1.0, 1.1])
+    batch = sysid.linear_model(Q.replace(Kt=kt))
+    assert batch.A.shape == (3, 4, 4) and batch.B.shape == (3, 4, 1)
+    for i in range(3):
+        single = sysid.linear_model(Q.replace(Kt=float(kt[i])))
+        np.testing.assert_allclose(batch.A[i], single.A, rtol=1e-14)
+        np.testing.assert_allclose(batch.B[i], single.B, rtol=1e-14)
