@@ -70,31 +70,59 @@ def _filter_matrices(hz: float, zeta: float, dt: float) -> tuple[np.ndarray, np.
     return e[:2, :2], e[:2, 2]
 
 
+ADAPTIVE = 0
+"""``substeps`` value that integrates each sample with diffrax's adaptive Tsit5."""
+
+
 def _nonlinear_step(coefficients, substeps: int, dt, rtol: float, atol: float,
-                    coulomb_smoothing: float):
+                    coulomb_smoothing: float, max_steps: int = 4096):
+    """One sample of the nonlinear plant for the batch (state (4, B)): ``substeps`` equal
+    Tsit5 steps, each error estimate kept (the largest error ratio is returned), or with
+    ``substeps == ADAPTIVE`` a ``diffeqsolve`` with a PID controller (inf when it fails)."""
     tableau = diffrax.Tsit5.tableau
-    h = dt / substeps
 
     def rates(y, u):
         return jnp.stack(jnp.broadcast_arrays(*state_rates(
             coefficients, y[0], y[1], y[2], y[3], u, coulomb_smoothing=coulomb_smoothing)))
 
+    if substeps == ADAPTIVE:
+        def worst_rms(error):
+            return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=0)))
+
+        term = diffrax.ODETerm(lambda t, y, u: rates(y, u))
+        controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
+
+        def adaptive(y, u):
+            sol = diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, dt, dt, y, args=u,
+                                      stepsize_controller=controller,
+                                      saveat=diffrax.SaveAt(t1=True), max_steps=max_steps,
+                                      throw=False)
+            failed = sol.result != diffrax.RESULTS.successful
+            return sol.ys[-1], jnp.where(failed, jnp.inf, 0.0).astype(y.dtype)
+
+        return adaptive
+
+    h = dt / substeps
+
     def combine(y, weights, ks):
         terms = [float(w) * k for w, k in zip(weights, ks, strict=False) if w != 0]
         return y + h * sum(terms[1:], terms[0])
 
+    def substep(carry, _):
+        y, worst, u = carry
+        ks = [rates(y, u)]
+        for row in tableau.a_lower:
+            ks.append(rates(combine(y, row, ks), u))
+        y1 = combine(y, tableau.b_sol, ks)
+        err = combine(jnp.zeros_like(y), tableau.b_error, ks)
+        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
+        worst = jnp.maximum(worst, jax.lax.stop_gradient(
+            jnp.max(jnp.sqrt(jnp.mean((err / scale) ** 2, axis=0)))))
+        return (y1, worst, u), None
+
     def step(y, u):
-        worst = jnp.zeros((), y.dtype)
-        for _ in range(substeps):
-            ks = [rates(y, u)]
-            for row in tableau.a_lower:
-                ks.append(rates(combine(y, row, ks), u))
-            y1 = combine(y, tableau.b_sol, ks)
-            err = combine(jnp.zeros_like(y), tableau.b_error, ks)
-            scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
-            worst = jnp.maximum(worst, jax.lax.stop_gradient(
-                jnp.max(jnp.sqrt(jnp.mean((err / scale) ** 2, axis=0)))))
-            y = y1
+        start = (y, jnp.zeros((), y.dtype), jnp.broadcast_to(u, y.shape[1:]))
+        (y, worst, _), _ = jax.lax.scan(substep, start, None, length=substeps)
         return y, worst
 
     return step
@@ -164,7 +192,7 @@ def closed_loop(
     filter_hz: float = 50.0,
     filter_zeta: float = 0.9,
     x0: ArrayLike | None = None,
-    substeps: int = 1,
+    substeps: int | None = None,
     rtol: float = 1e-6,
     atol: float = 1e-9,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
@@ -174,8 +202,12 @@ def closed_loop(
     ``gains`` (..., 4) is K for [θ, α, θ̇, α̇]; ``reference`` (..., N) the hub reference
     θ_ref,k [rad] at each sample (shape it before, e.g. with a shaper); parameter fields,
     gains, reference and ``x0`` (..., 4) broadcast over leading batch axes. ``plant`` is
-    ``"linear"`` (exact ZOH) or ``"nonlinear"`` (Tsit5, ``substeps`` per sample, each step's
-    error estimate checked against ``rtol``/``atol``); ``velocity`` ``"exact"`` or
+    ``"linear"`` (exact ZOH) or ``"nonlinear"`` (Tsit5, ``substeps`` equal steps per sample,
+    each step's error estimate checked against ``rtol``/``atol``; by default one, and where
+    a step misses the tolerances — e.g. the stiff smoothed Coulomb friction of a fitted hub
+    — the record is run again with diffrax's adaptive Tsit5 within every sample
+    (``substeps=ADAPTIVE`` asks for that directly; inside a caller's jit only the first is
+    tried)); ``velocity`` ``"exact"`` or
     ``"filtered"`` (the dirty derivative at ``filter_hz`` and ``filter_zeta``). Raises
     :class:`~sysid.simulate.SimulationError` when a nonlinear step misses its tolerance or
     a state becomes non-finite (inside a caller's jit: an equinox runtime error).
@@ -191,8 +223,9 @@ def closed_loop(
     if filter_hz >= 0.5 / dt:
         raise ValueError(f"filter_hz {filter_hz} must be below the Nyquist frequency "
                          f"{0.5 / dt:g} Hz")
-    if not (isinstance(substeps, int) and substeps >= 1):
-        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if substeps is not None and not (isinstance(substeps, int) and substeps >= 0):
+        raise ValueError(f"substeps must be an integer >= 1, ADAPTIVE (0) or None, got "
+                         f"{substeps!r}")
     reference = jnp.asarray(reference)
     if not jnp.issubdtype(reference.dtype, jnp.floating):
         reference = reference.astype(jnp.result_type(float))
@@ -203,13 +236,19 @@ def closed_loop(
     if gains.shape[-1:] != (4,):
         raise ValueError(f"gains must have shape (..., 4), got {gains.shape}")
     x0 = jnp.zeros(4, reference.dtype) if x0 is None else jnp.asarray(x0, reference.dtype)
-    x, u, error, finite = _loop(params, gains, reference, x0, dt=float(dt), vmax=float(vmax),
-                                plant=plant, velocity=velocity, filter_hz=float(filter_hz),
-                                filter_zeta=float(filter_zeta), substeps=substeps,
-                                rtol=float(rtol), atol=float(atol),
-                                coulomb_smoothing=float(coulomb_smoothing))
-    message_error = (f"a nonlinear step missed rtol={rtol:g}/atol={atol:g}: increase substeps "
-                     f"(now {substeps})")
+    tries = [substeps] if substeps is not None else (
+        [1] if plant == "linear" else [1, ADAPTIVE])
+    for count in tries:
+        x, u, error, finite = _loop(params, gains, reference, x0, dt=float(dt),
+                                    vmax=float(vmax), plant=plant, velocity=velocity,
+                                    filter_hz=float(filter_hz), filter_zeta=float(filter_zeta),
+                                    substeps=count, rtol=float(rtol), atol=float(atol),
+                                    coulomb_smoothing=float(coulomb_smoothing))
+        if isinstance(error, jax.core.Tracer) or float(error) <= 1.0 or not bool(finite):
+            break
+    how = "the adaptive solver" if count == ADAPTIVE else f"{count} sub-steps per sample"
+    message_error = (f"a nonlinear step missed rtol={rtol:g}/atol={atol:g} with {how}: pass "
+                     "more substeps, substeps=ADAPTIVE or looser tolerances")
     message_finite = "the closed loop produced non-finite states: check gains and parameters"
     if isinstance(error, jax.core.Tracer):
         x = eqx.error_if(x, error > 1.0, message_error)

@@ -72,11 +72,25 @@ def test_nonlinear_loop_agrees_with_linear_for_small_motion_and_differs_for_larg
     assert gap > 0.02 * math.radians(60.0)
     # the per-step error estimate is checked: an impossible tolerance is reported
     with pytest.raises(sysid.SimulationError, match="substeps"):
-        control.closed_loop(V, k, big, plant="nonlinear", rtol=1e-15, atol=1e-18)
+        control.closed_loop(V, k, big, plant="nonlinear", rtol=1e-15, atol=1e-18, substeps=1)
     # two sub-steps per sample change the answer by far less than the tolerance
     two = control.closed_loop(V, k, big, plant="nonlinear", substeps=2)
     nl_big = control.closed_loop(V, k, big, plant="nonlinear")
     assert float(jnp.max(jnp.abs(two.x - nl_big.x))) < 1e-6
+
+
+def test_stiff_hub_friction_gets_more_substeps_automatically():
+    rough = Q.replace(Tc=0.03, Jh=2.084e-3)  # smoothed Coulomb friction: ~700 1/s near rest
+    k = control.lqr(rough)
+    ref = control.step_reference(STEP, 1.0, DT)
+    with pytest.raises(sysid.SimulationError, match="1 sub-steps"):
+        control.closed_loop(rough, k, ref, plant="nonlinear", substeps=1)
+    auto = control.closed_loop(rough, k, ref, plant="nonlinear")  # falls back to adaptive
+    fine = control.closed_loop(rough, k, ref, plant="nonlinear", substeps=64)
+    assert float(jnp.max(jnp.abs(auto.x - fine.x))) < 1e-6
+    # friction leaves the hub short of the reference: the loop is not the linear one
+    linear = control.closed_loop(rough, k, ref)
+    assert float(jnp.max(jnp.abs(auto.tip - linear.tip))) > 1e-3
 
 
 def test_loop_is_batched_and_differentiable():
@@ -210,7 +224,7 @@ def test_shaped_reference_is_exact_on_the_grid_and_keeps_the_final_value():
     (dict(dt=0.0), "dt"),
     (dict(vmax=-1.0), "vmax"),
     (dict(filter_hz=400.0), "Nyquist"),
-    (dict(substeps=0), "substeps"),
+    (dict(substeps=-1), "substeps"),
 ])
 def test_closed_loop_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
