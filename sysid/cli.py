@@ -819,6 +819,7 @@ def _shape(args: argparse.Namespace) -> int:
 
     vmax_band, _ = shaping.worst_vibration(shaper, wn, zeta, band=args.band)
     insens = shaping.insensitivity(shaper, wn, zeta, vtol=args.vtol)
+    excites = shaping.excitation(shaper, wn, zeta)
     duration = float(shaper.duration)
     amplitudes = [float(a) for a in np.asarray(shaper.amplitudes)]
     times = [float(t) for t in np.asarray(shaper.times)]
@@ -830,6 +831,11 @@ def _shape(args: argparse.Namespace) -> int:
         print(f"  A = {a:+.6f} at t = {t:.6f} s ({t / period:.4f} Td)")
     print(f"worst-case V over +-{100 * args.band:g} % of wn: {100 * vmax_band:.4f} %; "
           f"insensitivity I({100 * args.vtol:g} %) = {insens:.5f}")
+    low, high = excites.step_range
+    print(f"a shaped unit step stays within [{low:.4g}, {high:.4g}]; worst V over 2-6 wn: "
+          f"{100 * excites.high_frequency_v:.1f} % of an unshaped step's"
+          + (" (negative impulses: the command reverses and excites higher modes more)"
+             if min(amplitudes) < 0 else ""))
     if design is not None:
         print(f"designed in {design.elapsed_s:.2f} s ({design.runs} runs, converged: "
               f"{design.converged})")
@@ -837,6 +843,8 @@ def _shape(args: argparse.Namespace) -> int:
                 "times": times, "duration": duration, "vmax_band": vmax_band,
                 "band": [1 - args.band, 1 + args.band], "insensitivity": insens,
                 "vtol": args.vtol, "duration_td": duration / period, "mode_source": source,
+                "excitation": {"step_range": list(excites.step_range),
+                               "high_frequency_v": excites.high_frequency_v},
                 "dt": args.dt, "sysid_version": sysid.__version__}
     if design is not None:
         document["design_seconds"] = design.elapsed_s

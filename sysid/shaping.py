@@ -53,8 +53,9 @@ DEFAULT_VTOL = 0.05
 :func:`shortest`."""
 
 __all__ = [
-    "DEFAULT_VTOL", "ArmVibration", "SensitivityCurve", "Shaper", "ShaperDesign",
+    "DEFAULT_VTOL", "ArmVibration", "Excitation", "SensitivityCurve", "Shaper", "ShaperDesign",
     "ShapingError", "arm_mode", "convolve", "damped_period", "design", "draw_params", "ei",
+    "excitation",
     "ei2",
     "insensitivity", "residual_arm_vibration", "residual_vibration", "robust",
     "sensitivity_curve", "shape_command", "shortest", "umzv", "vibration_band",
@@ -701,6 +702,31 @@ def _worst(a, t, bands: _Bands):
     v2c = np.asarray(_v2_curve(a_j, t_j, jnp.asarray(om_p), jnp.asarray(ze_p)))[:k] * _PCT2
     v2c = np.maximum(v2c, v2[rows, cols])
     return cand_om, cand_ze, v2c
+
+
+class Excitation(NamedTuple):
+    """What a shaper's impulses ask of the actuator and of unmodelled modes.
+
+    ``step_range`` (min, max): the extremes of the shaped unit step, the partial sums
+    A₁, A₁ + A₂, …; outside [0, 1] (negative impulses) the shaped command overshoots its
+    target and reverses, so a voltage command near the limit saturates. ``high_frequency_v``:
+    the worst V over ω ∈ [2, 6]·ωn at the mode's ζ, what is left of a step's excitation at
+    frequencies above the design mode (a unit step has V = 1) — negative shapers pass more
+    of it to higher bending modes.
+    """
+
+    step_range: tuple[float, float]
+    high_frequency_v: float
+
+
+def excitation(shaper: Shaper, wn: float, zeta: float = 0.0) -> Excitation:
+    """:class:`Excitation` of a shaper designed for the mode (``wn`` [rad/s], ``zeta``)."""
+    shaper = _check_shaper(shaper)
+    wn_a, zeta_a = _check_mode(wn, zeta)
+    order = np.argsort(np.asarray(shaper.times, dtype=float), kind="stable")
+    sums = np.cumsum(np.asarray(shaper.amplitudes, dtype=float)[order])
+    high = _curve(shaper, np.linspace(2.0, 6.0, 2001) * float(wn_a), float(zeta_a))
+    return Excitation((float(min(0.0, sums.min())), float(sums.max())), float(np.max(high)))
 
 
 def worst_vibration(shaper: Shaper, wn: ArrayLike, zeta: ArrayLike = 0.0, *,

@@ -30,7 +30,15 @@ def test_zvd_json_matches_shaping_md(tmp_path, capsys):
     assert doc["duration"] == pytest.approx(TD, rel=1e-12)
     assert doc["vmax_band"] == pytest.approx(0.090757, abs=1e-6)  # V(0.8 wn) of the table
     assert doc["insensitivity"] == pytest.approx(0.29656, abs=1e-5)
+    assert doc["excitation"]["step_range"] == pytest.approx([0.0, 1.0])
     assert "Td" in capsys.readouterr().out
+
+
+def test_umzv_reports_what_its_negative_impulse_excites(tmp_path, capsys):
+    doc = run(tmp_path, "--wn", str(WN), "--zeta", str(ZETA), "--kind", "umzv")
+    assert min(doc["amplitudes"]) < 0 and doc["duration"] == pytest.approx(TD / 3, rel=0.05)
+    assert doc["excitation"]["high_frequency_v"] > 1.0
+    assert "negative impulses" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("td,target", [(1.0, 0.0474), (1.5, 0.0073)])

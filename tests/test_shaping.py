@@ -389,6 +389,15 @@ def test_negative_design_is_at_least_um_zv():
     assert worst_on_band(d.shaper, WN, ZETA, 0.05) <= worst_on_band(um, WN, ZETA, 0.05)
     positive = shaping.design(WN, ZETA, max_duration=float(um.duration), band=0.05)
     assert positive.max_vibration > 5 * d.max_vibration
+    # what negative impulses excite: the shaped step reverses, and more high-frequency
+    # content passes than through a positive shaper
+    neg, pos = shaping.excitation(d.shaper, WN, ZETA), shaping.excitation(shaping.zvd(WN, ZETA),
+                                                                         WN, ZETA)
+    assert neg.step_range[0] == 0.0 and neg.step_range[1] > 1.0 - 1e-9
+    um_range = shaping.excitation(um, WN, ZETA).step_range
+    assert um_range == pytest.approx((0.0, 1.0))  # partial sums 1, 0, 1: it stops dead
+    assert pos.step_range == pytest.approx((0.0, 1.0)) and pos.high_frequency_v < 1.0
+    assert neg.high_frequency_v > pos.high_frequency_v
 
 
 def test_design_on_a_sample_grid():
