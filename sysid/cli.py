@@ -250,6 +250,9 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="simulated time after the step (default %(default)g s)")
     tun.add_argument("--velocity", choices=control.VELOCITIES, default="exact",
                      help="rates fed back: exact, or the rig's 50 Hz dirty derivative")
+    tun.add_argument("--plant", choices=control.PLANTS, default="linear",
+                     help="design on the linear plant (default) or the nonlinear one "
+                     "(gravity, hub Coulomb friction Tc; slower)")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
     tun.add_argument("--plot", metavar="FILE.png", help="write the closed-loop responses")
     tun.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -944,7 +947,7 @@ def _tune(args: argparse.Namespace) -> int:
         result = control.tune(params, samples=samples, step=step, dt=args.dt, vmax=args.vmax,
                               horizon=args.horizon, max_alpha_deg=args.max_alpha_deg,
                               max_overshoot_pct=args.max_overshoot_pct,
-                              velocity=args.velocity, shaper=shaper,
+                              velocity=args.velocity, plant=args.plant, shaper=shaper,
                               co_design=args.shaper == "robust", progress=show)
     except sysid.SimulationError as err:
         raise CommandError(f"closed-loop simulation failed: {err}", status=1) from None
@@ -964,6 +967,7 @@ def _tune(args: argparse.Namespace) -> int:
                          "worst_case": None if result.baseline_worst_case is None
                          else result.baseline_worst_case.to_dict()},
         "feasible": result.feasible, "step_deg": args.step_deg, "velocity": args.velocity,
+        "plant": args.plant,
         "robust": spreads, "limits": {"max_alpha_deg": args.max_alpha_deg,
                                       "max_overshoot_pct": args.max_overshoot_pct},
         "params": label, "seconds": result.seconds, "sysid_version": sysid.__version__,
@@ -981,7 +985,7 @@ def _tune(args: argparse.Namespace) -> int:
             name: control.closed_loop(
                 evaluate, gains,
                 control.step_reference(step, args.horizon, args.dt, shaper=sh),
-                dt=args.dt, vmax=args.vmax, velocity=args.velocity)
+                dt=args.dt, vmax=args.vmax, velocity=args.velocity, plant=args.plant)
             for name, gains, sh in (("LQR", result.baseline_gains, shaper),
                                     ("tuned", result.gains, result.shaper))}
         _atomic_write(plot_path, lambda tmp: plot_closed_loop(

@@ -454,9 +454,9 @@ def _unpack(z, scale, base_shaper, co_design: bool, n_impulses: int):
 
 
 @functools.partial(jax.jit, static_argnames=("n", "dt", "vmax", "velocity", "co_design",
-                                             "n_impulses"))
+                                             "n_impulses", "plant", "substeps"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
-                 n, dt, vmax, velocity, co_design, n_impulses):
+                 n, dt, vmax, velocity, co_design, n_impulses, plant, substeps):
     """Squared constraint violations (and a small tracking term) of a design, and its
     gradient; jitted once per static layout so that repeated designs do not recompile."""
 
@@ -465,8 +465,8 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
         t = jnp.arange(n) * dt
         reference = _step_reference(step, n, dt, None if sh is None else Shaper(*sh))
         x, u, _, _ = _loop(design_set, gains, reference, jnp.zeros(4, reference.dtype), dt=dt,
-                           vmax=vmax, plant="linear", velocity=velocity, filter_hz=50.0,
-                           filter_zeta=0.9, substeps=1, rtol=1e-6, atol=1e-9,
+                           vmax=vmax, plant=plant, velocity=velocity, filter_hz=50.0,
+                           filter_zeta=0.9, substeps=substeps, rtol=1e-6, atol=1e-9,
                            coulomb_smoothing=COULOMB_SMOOTHING)
         sign = jnp.sign(step)
         error = (x[..., 0] + x[..., 1] - step) * sign
@@ -503,6 +503,8 @@ def tune(
     max_overshoot_pct: float = 2.0,
     stability_margin: float = 3.0,
     velocity: str = "exact",
+    plant: str = "linear",
+    design_substeps: int = 4,
     init: ArrayLike | None = None,
     shaper=None,
     co_design: bool = False,
@@ -513,11 +515,14 @@ def tune(
     """Tune K by gradient descent for the fastest tip settling under the constraints.
 
     The loop is simulated as the rig runs it (sampled at ``dt``, ZOH, clipped to ±``vmax``,
-    ``velocity`` exact or filtered) on the linear plant, for a hub step of ``step`` rad over
-    ``horizon`` s. Constraints: max |α| ≤ ``max_alpha_deg``, tip overshoot ≤
-    ``max_overshoot_pct``, every pole of the sampled linear loop inside |z| ≤ e^{−σ dt}
-    (σ = ``stability_margin`` 1/s). With ``samples`` (a batched
-    :class:`~sysid.params.Params`, e.g. :func:`grid_samples` or draws from a fit's
+    ``velocity`` exact or filtered), for a hub step of ``step`` rad over ``horizon`` s, on
+    the linear plant or with ``plant="nonlinear"`` on the nonlinear one (gravity, hub
+    Coulomb friction; the gradients then go through ``design_substeps`` fixed Tsit5 steps
+    per sample, and every measured metric through :func:`closed_loop`'s checked solver).
+    Constraints: max |α| ≤ ``max_alpha_deg``, tip overshoot ≤ ``max_overshoot_pct``, every
+    pole of the sampled linear loop inside |z| ≤ e^{−σ dt} (σ = ``stability_margin`` 1/s).
+    With ``samples`` (a batched :class:`~sysid.params.Params`, e.g. :func:`grid_samples`
+    or draws from a fit's
     covariance) they must hold on every sample and the settling time minimised is the worst
     one: the minimax, in epigraph form.
 
@@ -549,6 +554,10 @@ def tune(
         raise ValueError(f"stability_margin must be >= 0, got {stability_margin}")
     if velocity not in VELOCITIES:
         raise ValueError(f"velocity must be one of {VELOCITIES}, got {velocity!r}")
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
+    if not (isinstance(design_substeps, int) and design_substeps >= 1):
+        raise ValueError(f"design_substeps must be an integer >= 1, got {design_substeps!r}")
     if co_design and shaper is None:
         raise ValueError("co_design needs a starting shaper")
     design_set = params if samples is None else samples
@@ -570,7 +579,7 @@ def tune(
 
     def metrics_of(gains, sh, where):
         ref = _step_reference(step, n, dt, sh)
-        return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax,
+        return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax, plant=plant,
                                         velocity=velocity), band=band)
 
     def search(z, base_shaper, design_co):
@@ -588,7 +597,8 @@ def tune(
             evaluations += 1
             v, g = _tuning_loss(jnp.asarray(zz), target, design_set, scale, fixed, step, limits,
                                 ad, bd, n=n, dt=dt, vmax=vmax, velocity=velocity,
-                                co_design=design_co, n_impulses=n_imp)
+                                co_design=design_co, n_impulses=n_imp, plant=plant,
+                                substeps=1 if plant == "linear" else design_substeps)
             return float(v), np.asarray(g, float)
 
         def measure(zz):

@@ -210,6 +210,20 @@ def test_co_designed_shaper_beats_lqr_with_zv_and_zvd_at_once():
     assert float(m.tip_overshoot_pct) <= 2.0
 
 
+def test_tuning_on_the_nonlinear_plant_pushes_through_hub_friction():
+    rough = Q.replace(Tc=0.03, Jh=2.084e-3, Beq=0.015)  # a real SRV02's hub
+    ref = control.step_reference(STEP, 1.5, DT)
+    linear = control.tune(rough, samples=control.grid_samples(rough, {"Ks": 0.2, "Jl": 0.2}),
+                          max_overshoot_pct=2.5)
+    stuck = control.loop_metrics(control.closed_loop(rough, linear.gains, ref,
+                                                     plant="nonlinear"))
+    assert math.isnan(float(stuck.tip_settling_s))  # friction holds the low-gain design back
+    result = control.tune(rough, plant="nonlinear")
+    m = result.metrics
+    assert result.feasible and float(m.tip_settling_s) <= 0.5
+    assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0
+
+
 def test_shaped_reference_is_exact_on_the_grid_and_keeps_the_final_value():
     sh = shaping.Shaper(np.array([0.3, 0.7]), np.array([0.0, 0.1]))
     ref = np.asarray(control.step_reference(2.0, 199 * DT, DT, shaper=sh))
@@ -236,6 +250,8 @@ def test_tune_and_grid_bad_input():
         control.tune(Q, step=0.0)
     with pytest.raises(ValueError, match="co_design"):
         control.tune(Q, co_design=True)
+    with pytest.raises(ValueError, match="plant"):
+        control.tune(Q, plant="flexible")
     with pytest.raises(ValueError, match="unknown parameter"):
         control.grid_samples(Q, {"Kx": 0.2})
     with pytest.raises(ValueError, match="spread"):
