@@ -24,6 +24,7 @@ import numpy as np
 import sysid
 
 from . import control, data, signals
+from ._files import write_folder
 from .params import ParamsError, validate
 from .simulate import METHODS, Trajectory
 
@@ -144,10 +145,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "write them as JSON and draw Bode, pole-zero and step-response figures.",
     )
     ana.set_defaults(handler=_analyze, prog=ana.prog)
-    ana.add_argument("--params", required=True, metavar="SET|PATH.json",
-                     help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
-    ana.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override parameters (SI)")
+    _add_params_arguments(ana)
     ana.add_argument("--step", type=float, default=1.0, metavar="VOLTS",
                      help="step height in V (default %(default)g)")
     ana.add_argument("--duration", type=float, metavar="S",
@@ -180,10 +178,7 @@ def _build_parser() -> argparse.ArgumentParser:
     shp.set_defaults(handler=_shape, prog=shp.prog)
     shp.add_argument("--wn", type=float, metavar="RAD_S", help="natural frequency in rad/s")
     shp.add_argument("--zeta", type=float, metavar="Z", help="damping ratio, 0 <= Z < 1")
-    shp.add_argument("--params", metavar="SET|PATH.json",
-                     help="take the mode from a named set or a JSON parameter file")
-    shp.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override parameters (SI), with --params")
+    _add_params_arguments(shp, required=False)
     shp.add_argument("--kind", required=True,
                      choices=("zv", "zvd", "zvdd", "ei", "ei2", "umzv", "robust", "si"))
     shp.add_argument("--band", type=float, default=0.2, metavar="FRACTION",
@@ -225,10 +220,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "against the LQR baseline (Q = diag(170, 50, 0.2, 2), R = 1).",
     )
     tun.set_defaults(handler=_tune, prog=tun.prog)
-    tun.add_argument("--params", required=True, metavar="SET|PATH.json",
-                     help="a named parameter set or a JSON file (e.g. a fit's params.json)")
-    tun.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override parameters (SI)")
+    _add_params_arguments(tun)
     tun.add_argument("--step-deg", type=float, default=20.0, metavar="DEG",
                      help="hub reference step in degrees (default %(default)g)")
     tun.add_argument("--dt", type=float, default=0.002, metavar="S",
@@ -259,12 +251,18 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _add_model_arguments(command: argparse.ArgumentParser) -> None:
-    """The options ``simulate`` and ``synth`` share: parameters, input, record, x0."""
-    command.add_argument("--params", required=True, metavar="SET|PATH.json",
-                         help="a named parameter set (quanser2010, thesis_vertical) or a JSON file")
+def _add_params_arguments(command: argparse.ArgumentParser, *, required: bool = True) -> None:
+    """``--params`` and its ``--set`` overrides."""
+    command.add_argument("--params", required=required, metavar="SET|PATH.json",
+                         help="a named parameter set (quanser2010, thesis_vertical) or a JSON "
+                         "file (e.g. a fit's params.json)")
     command.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
                          help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+
+
+def _add_model_arguments(command: argparse.ArgumentParser) -> None:
+    """The options ``simulate`` and ``synth`` share: parameters, input, record, x0."""
+    _add_params_arguments(command)
     command.add_argument("--input", required=True, metavar="SPEC",
                          help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
                          "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
@@ -524,8 +522,6 @@ def _print_fit_summary(result, validation) -> None:
 def _write_fit(out: Path, result, records, validation, args, *, title: str) -> None:
     """Write the three files into a fresh folder beside ``out``, then swap it in."""
     import json
-    import shutil
-    import tempfile
 
     from .plots import plot_fit
 
@@ -554,23 +550,15 @@ def _write_fit(out: Path, result, records, validation, args, *, title: str) -> N
         "data": [str(p) for p in args.data], "validate": [str(p) for p in args.validate],
         "method": args.method, "sysid_version": sysid.__version__,
     }
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    def fill(folder: Path) -> None:
+        (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
+        sysid.save_params(result.params, folder / "params.json")
+        plot_fit(records, result.states, folder / "fit.png", title=f"fit from {title}")
+
     try:
-        (staging / "result.json").write_text(json.dumps(document, indent=2) + "\n")
-        sysid.save_params(result.params, staging / "params.json")
-        plot_fit(records, result.states, staging / "fit.png", title=f"fit from {title}")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(staging, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(staging, out)
+        write_folder(out, fill)
     except OSError as err:
         raise CommandError(f"cannot write {out} ({err.strerror})", status=1) from None
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
 
 
 # --- analyze ---------------------------------------------------------------------------------

@@ -14,9 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, control, data, identify, shaping
+from ._files import write_folder
 from .params import load_params
 
 START_FACTORS = {"Ks": 0.7, "Jl": 1.5, "Km": 1.3, "Kt": 0.8}
@@ -265,17 +263,4 @@ def run_into(out: Path, *, force: bool, progress: Callable[[str], None] = print)
     out = Path(out)
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists (pass --force to replace it)")
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        result = run(staging, progress=progress, label=str(out))
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(staging, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(staging, out)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
-    return result
+    return write_folder(out, lambda staging: run(staging, progress=progress, label=str(out)))
