@@ -12,7 +12,6 @@ import math
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
@@ -23,7 +22,7 @@ from jax.typing import ArrayLike
 
 from .model import OUTPUT_NAMES, STATE_NAMES, LinearModel, linear_model, modes
 from .params import Params
-from .simulate import Trajectory, simulate
+from .simulate import Trajectory, simulate, zoh_matrices
 
 # --- step metrics ----------------------------------------------------------------------------
 
@@ -220,15 +219,6 @@ def _state_space(system: Params | LinearModel, gravity: bool) -> LinearModel:
     raise TypeError(f"system must be Params or LinearModel, got {type(system).__name__}")
 
 
-def _zoh_pair(A: Array, B: Array, dt: float) -> tuple[Array, Array]:
-    n, m = A.shape[-1], B.shape[-1]
-    batch = A.shape[:-2]
-    top = jnp.concatenate([A, jnp.broadcast_to(B, batch + B.shape[-2:])], -1)
-    augmented = jnp.concatenate([top, jnp.zeros(batch + (m, n + m), top.dtype)], -2) * dt
-    e = jax.scipy.linalg.expm(augmented)
-    return e[..., :n, :n], e[..., :n, n:]
-
-
 class FrequencyResponse(eqx.Module):
     """A frequency response G(jω) from the voltage to the outputs.
 
@@ -281,7 +271,7 @@ def frequency_response(
     if dt is None:
         s = 1j * omega
     else:
-        A, B = _zoh_pair(A, B, dt)
+        A, B = zoh_matrices(A, B, dt)
         s = jnp.exp(1j * omega * dt)
     n = A.shape[-1]
     eye = jnp.eye(n, dtype=s.dtype)
@@ -399,7 +389,7 @@ def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float 
     if A.ndim != 2:
         raise ValueError("to_control needs an unbatched system")
     if dt is not None:
-        A, B = _zoh_pair(A, B, dt)
+        A, B = zoh_matrices(A, B, dt)
     C = np.asarray(lin.C, float)
     outputs = list(OUTPUT_NAMES) if C.shape[0] == len(OUTPUT_NAMES) else None
     states = list(STATE_NAMES) if A.shape[0] == len(STATE_NAMES) else None

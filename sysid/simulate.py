@@ -73,18 +73,25 @@ class Trajectory(eqx.Module):
         return self.x[..., 0] + self.x[..., 1]
 
 
-def discretize(params: Params, dt: ArrayLike) -> tuple[Array, Array]:
-    """Exact ZOH discretisation of :func:`~sysid.model.linear_model` (hanging rest).
-
-    Returns ``Ad`` (..., 4, 4) = e^{A dt} and ``Bd`` (..., 4) = ∫₀^dt e^{A s} ds · B, from one
-    matrix exponential of the augmented matrix [[A, B], [0, 0]]·dt.
-    """
-    lin = linear_model(params, gravity=True)
-    batch = lin.A.shape[:-2]
-    top = jnp.concatenate([lin.A, lin.B], -1)
-    augmented = jnp.concatenate([top, jnp.zeros(batch + (1, 5), top.dtype)], -2) * dt
+def zoh_matrices(A: ArrayLike, B: ArrayLike, dt: ArrayLike) -> tuple[Array, Array]:
+    """Exact ZOH discretisation of ẋ = A x + B u: ``Ad`` (..., n, n) = e^{A dt} and ``Bd``
+    (..., n, m) = ∫₀^dt e^{A s} ds · B, from one matrix exponential of [[A, B], [0, 0]]·dt."""
+    A, B = jnp.asarray(A), jnp.asarray(B)
+    n, m = A.shape[-1], B.shape[-1]
+    batch = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    top = jnp.concatenate([jnp.broadcast_to(A, batch + (n, n)),
+                           jnp.broadcast_to(B, batch + (n, m))], -1)
+    augmented = jnp.concatenate([top, jnp.zeros(batch + (m, n + m), top.dtype)], -2) * dt
     e = jax.scipy.linalg.expm(augmented)
-    return e[..., :4, :4], e[..., :4, 4]
+    return e[..., :n, :n], e[..., :n, n:]
+
+
+def discretize(params: Params, dt: ArrayLike) -> tuple[Array, Array]:
+    """Exact ZOH discretisation (:func:`zoh_matrices`) of :func:`~sysid.model.linear_model`
+    about the hanging rest: ``Ad`` (..., 4, 4) and ``Bd`` (..., 4)."""
+    lin = linear_model(params, gravity=True)
+    ad, bd = zoh_matrices(lin.A, lin.B, dt)
+    return ad, bd[..., 0]
 
 
 def _block_length(n: int) -> int:
