@@ -571,7 +571,6 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    import json
 
     from . import analysis
 
@@ -616,11 +615,7 @@ def _analyze(args: argparse.Namespace) -> int:
         "step_volts": args.step, "step_method": args.method, "step_duration": duration,
         "dt": args.dt, "band": args.band, "sysid_version": sysid.__version__,
     }
-    written = []
-    if json_path is not None:
-        _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(document, indent=2)
-                                                             + "\n"))
-        written.append(str(json_path))
+    written = [] if json_path is None else [_write_json(json_path, document)]
     if plot_dir is not None:
         from .plots import plot_bode, plot_pole_zero, plot_step
 
@@ -639,6 +634,23 @@ def _analyze(args: argparse.Namespace) -> int:
     if written:
         print("wrote " + " and ".join(written))
     return 0
+
+
+def _json_and_plot_paths(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """The checked ``--json`` and ``--plot`` paths (None where not given)."""
+    json_path = _output_path(args.json, "--json", force=args.force) if args.json else None
+    plot_path = _output_path(args.plot, "--plot", force=args.force) if args.plot else None
+    if json_path and plot_path and os.path.realpath(json_path) == os.path.realpath(plot_path):
+        raise CommandError(f"--plot {args.plot}: is the same file as --json")
+    return json_path, plot_path
+
+
+def _write_json(path: Path, document: dict) -> str:
+    """Write ``document`` as indented JSON to ``path`` atomically; returns the path's text."""
+    import json
+
+    _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n"))
+    return str(path)
 
 
 def _plot_folder(text: str, *, force: bool) -> Path:
@@ -742,7 +754,6 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _shape(args: argparse.Namespace) -> int:
-    import json
 
     from . import shaping
 
@@ -781,10 +792,7 @@ def _shape(args: argparse.Namespace) -> int:
         if args.kind not in ("robust", "si"):
             raise CommandError(f"--dt applies to --kind robust and si, not {args.kind} (its "
                                "impulse times are fixed)")
-    json_path = _output_path(args.json, "--json", force=args.force) if args.json else None
-    plot_path = _output_path(args.plot, "--plot", force=args.force) if args.plot else None
-    if json_path and plot_path and os.path.realpath(json_path) == os.path.realpath(plot_path):
-        raise CommandError(f"--plot {args.plot}: is the same file as --json")
+    json_path, plot_path = _json_and_plot_paths(args)
 
     period = shaping.damped_period(wn, zeta)
     design = None
@@ -839,11 +847,7 @@ def _shape(args: argparse.Namespace) -> int:
                 "dt": args.dt, "sysid_version": sysid.__version__}
     if design is not None:
         document["design_seconds"] = design.elapsed_s
-    written = []
-    if json_path is not None:
-        _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(document, indent=2)
-                                                             + "\n"))
-        written.append(str(json_path))
+    written = [] if json_path is None else [_write_json(json_path, document)]
     if plot_path is not None:
         from .plots import plot_shaper
 
@@ -885,7 +889,6 @@ def _check_positive(value: float, flag: str, unit: str) -> None:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    import json
 
     from . import shaping
 
@@ -901,10 +904,7 @@ def _tune(args: argparse.Namespace) -> int:
     if args.horizon < 20 * args.dt:
         raise CommandError(f"--horizon {args.horizon:g} s is shorter than 20 samples of --dt")
     spreads = _spreads(args.robust) if args.robust else None
-    json_path = _output_path(args.json, "--json", force=args.force) if args.json else None
-    plot_path = _output_path(args.plot, "--plot", force=args.force) if args.plot else None
-    if json_path and plot_path and os.path.realpath(json_path) == os.path.realpath(plot_path):
-        raise CommandError(f"--plot {args.plot}: is the same file as --json")
+    json_path, plot_path = _json_and_plot_paths(args)
 
     samples = control.grid_samples(params, spreads) if spreads else None
     k_lqr = control.lqr(params)
@@ -960,11 +960,7 @@ def _tune(args: argparse.Namespace) -> int:
                                       "max_overshoot_pct": args.max_overshoot_pct},
         "params": label, "seconds": result.seconds, "sysid_version": sysid.__version__,
     }
-    written = []
-    if json_path is not None:
-        _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(document, indent=2)
-                                                             + "\n"))
-        written.append(str(json_path))
+    written = [] if json_path is None else [_write_json(json_path, document)]
     if plot_path is not None:
         from .plots import plot_closed_loop
 
