@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import DataError as DataError
 from .params import Params
 from .simulate import simulate
 
@@ -42,8 +43,6 @@ rounding of the times stays far below it)."""
 ANGLE_UNITS = ("rad", "deg")
 
 
-class DataError(ValueError):
-    """A log file is unreadable or invalid; the message names the file, column and row."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

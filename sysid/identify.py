@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .errors import FitError as FitError
 from .metrics import WhitenessTest, fit_percent, whiteness
 from .model import COULOMB_SMOOTHING
 from .params import PARAM_NAMES, Params
@@ -42,10 +43,6 @@ determine Ks/Jh, Ks (1/Jh + 1/Jl), bV/Jh ∝ Kt and Beff/Jh = (Beq + bV Km Kg)/J
 are then separately identifiable (MODEL.md §7)."""
 
 Z95 = 1.959963984540054
-
-
-class FitError(RuntimeError):
-    """The fit could not start or diverged; the message says where."""
 
 
 class FitProgress(NamedTuple):

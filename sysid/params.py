@@ -19,6 +19,8 @@ import equinox as eqx
 import numpy as np
 from jax.typing import ArrayLike
 
+from .errors import ParamsError as ParamsError
+
 
 def _param(unit: str, meaning: str, *, positive: bool = False, nonnegative: bool = True):
     return eqx.field(
@@ -94,8 +96,6 @@ PARAM_UNITS: dict[str, str] = {f.name: f.metadata["unit"] for f in dataclasses.f
 """SI unit of each field, for tables and files."""
 
 
-class ParamsError(ValueError):
-    """A parameter set or file is invalid; the message names the key."""
 
 
 def validate(values: Mapping[str, object], *, source: str = "parameters") -> dict[str, float]:

@@ -44,6 +44,7 @@ import scipy.optimize
 from jax import Array
 from jax.typing import ArrayLike
 
+from .errors import ShapingError as ShapingError
 from .model import modes as _model_modes
 from .params import PARAM_NAMES, Params
 from .simulate import Trajectory, simulate
@@ -63,8 +64,6 @@ __all__ = [
 ]
 
 
-class ShapingError(RuntimeError):
-    """A shaper solve or design failed to converge; the message says what to change."""
 
 
 # --- the shaper container -----------------------------------------------------------------

@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from .errors import SignalError as SignalError
+
 __all__ = [
     "PRBS_TAPS",
     "SPEC_FORMS",
@@ -48,8 +50,6 @@ SPEC_FORMS: dict[str, str] = {
 """The ``--input`` forms :func:`from_spec` understands (A in V, frequencies in Hz)."""
 
 
-class SignalError(ValueError):
-    """A signal's options or spec string are invalid; the message says which and why."""
 
 
 # --- shared checks --------------------------------------------------------------------------

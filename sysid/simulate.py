@@ -30,6 +30,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
 from .params import Params
 
@@ -284,8 +285,6 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
 _OK, _NON_FINITE, _SOLVER_FAILED = 0, 1, 2
 
 
-class SimulationError(RuntimeError):
-    """A simulation failed: the adaptive solver gave up, or a state became non-finite."""
 
 
 def _failure_message(status: int, max_steps: int) -> str:
