@@ -12,6 +12,7 @@ import math
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
@@ -20,9 +21,11 @@ import scipy.signal
 from jax import Array
 from jax.typing import ArrayLike
 
+from .errors import ArgumentError
+from .limits import MAX_STATE_SAMPLES, check_work
 from .model import OUTPUT_NAMES, STATE_NAMES, LinearModel, linear_model, modes
 from .params import Params
-from .simulate import Trajectory, simulate, zoh_matrices
+from .simulate import Trajectory, check_dt, simulate, zoh_matrices
 
 # --- step metrics ----------------------------------------------------------------------------
 
@@ -92,15 +95,17 @@ def step_metrics(
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
     if t.ndim != 1 or y.shape != t.shape or t.size < 5:
-        raise ValueError(f"t and y must be 1-D of one length >= 5, got {t.shape} and {y.shape}")
+        raise ArgumentError(f"t and y must be 1-D of one length >= 5, got {t.shape} and "
+                            f"{y.shape}", argument="t" if t.ndim != 1 or t.size < 5 else "y")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
-        raise ValueError("t and y must be finite")
+        raise ArgumentError("t and y must be finite",
+                            argument="y" if np.all(np.isfinite(t)) else "t")
     if np.any(np.diff(t) <= 0):
-        raise ValueError("t must be strictly increasing")
+        raise ArgumentError("t must be strictly increasing", argument="t")
     if not 0 < band < 1:
-        raise ValueError(f"band must be a fraction in (0, 1), got {band}")
+        raise ArgumentError(f"band must be a fraction in (0, 1), got {band}", argument="band")
     if not 0 < tail < 0.5:
-        raise ValueError(f"tail must be a fraction in (0, 0.5), got {tail}")
+        raise ArgumentError(f"tail must be a fraction in (0, 0.5), got {tail}", argument="tail")
     time = t - t[0]
     n = t.size
     start = float(y[0]) if initial is None else float(initial)
@@ -182,6 +187,22 @@ def default_duration(params: Params, *, gravity: bool = True) -> float:
     return float(min(20.0, max(1.0, 8.0 / slowest)))
 
 
+def _record_length(duration, dt, *, samples_per_step: int, max_samples: float,
+                   what: str) -> int:
+    """round(duration/dt) + 1 samples, after checking ``duration`` [s] and ``dt`` [s] and that
+    ``samples_per_step`` × that many state samples stay within ``max_samples``."""
+    if isinstance(duration, bool) or not isinstance(duration, int | float | np.integer
+                                                    | np.floating) or not (
+            math.isfinite(duration) and duration > 0):
+        raise ArgumentError(f"duration must be a positive, finite number of seconds, got "
+                            f"{duration!r}", argument="duration")
+    check_dt(dt)
+    steps = float(duration) / float(dt)
+    check_work((steps + 1) * samples_per_step, what=f"{what} of {float(duration):g} s at dt = "
+               f"{float(dt):g} s", argument="duration/dt", limit=max_samples)
+    return int(round(steps)) + 1
+
+
 def step_response(
     params: Params,
     *,
@@ -190,16 +211,20 @@ def step_response(
     dt: float = 0.002,
     method: str = "zoh",
     band: float = 0.02,
+    max_samples: float = MAX_STATE_SAMPLES,
 ) -> StepResponse:
-    """Simulate a ``volts`` step from the hanging rest and measure θ, α and tip.
+    """Simulate a ``volts`` [V] step from the hanging rest and measure θ, α and tip.
 
-    ``duration`` defaults to :func:`default_duration`; ``method`` is ``"zoh"`` (linear
-    model) or ``"ode"`` (nonlinear). Unbatched parameters.
+    ``duration`` [s] defaults to :func:`default_duration`; ``dt`` [s] is the sample time;
+    ``method`` is ``"zoh"`` (linear model) or ``"ode"`` (nonlinear). Unbatched parameters.
+    A record of more than ``max_samples`` state samples (4 per time sample) is refused
+    (:class:`~sysid.WorkLimitError`) before anything is allocated.
     """
     if not math.isfinite(volts) or volts == 0:
-        raise ValueError(f"volts must be a non-zero number, got {volts}")
-    duration = default_duration(params) if duration is None else float(duration)
-    n = int(round(duration / dt)) + 1
+        raise ArgumentError(f"volts must be a non-zero number, got {volts}", argument="volts")
+    duration = default_duration(params) if duration is None else duration
+    n = _record_length(duration, dt, samples_per_step=4, max_samples=max_samples,
+                       what="a step response")
     u = np.full(n, float(volts))
     traj = simulate(params, u, dt=dt, method=method)
     t = np.asarray(traj.t)
@@ -255,19 +280,24 @@ def frequency_response(
     gravity: bool = True,
     dt: float | None = None,
 ) -> FrequencyResponse:
-    """Exact frequency response C (jωI − A)⁻¹ B + D at ``omega`` (F,) rad/s, ω > 0.
+    """Exact frequency response C (jωI − A)⁻¹ B + D at ``omega`` (F,) rad/s, ω >= 0.
 
     ``system`` is a :class:`~sysid.params.Params` (its :func:`~sysid.model.linear_model`
     with ``gravity``) or any :class:`~sysid.model.LinearModel` (batched A and B allowed).
     With ``dt`` it is the response of the ZOH-sampled system, Cd (e^{jω dt} I − Ad)⁻¹ Bd,
     which is what a log sampled at ``dt`` measures (up to ω < π/dt). Jit/grad-compatible.
+    A concrete ``omega`` with a NaN, infinite or negative entry, or a concrete ``dt`` that
+    is not positive and finite, raises :class:`~sysid.ArgumentError`.
     """
+    _check_omega(omega)
+    if dt is not None:
+        check_dt(dt)
     lin = _state_space(system, gravity)
     A, B = jnp.asarray(lin.A), jnp.asarray(lin.B)
     C, D = jnp.asarray(lin.C), jnp.asarray(lin.D)
     omega = jnp.asarray(omega, dtype=A.dtype)
     if omega.ndim != 1:
-        raise ValueError(f"omega must be 1-D (F,), got shape {omega.shape}")
+        raise ArgumentError(f"omega must be 1-D (F,), got shape {omega.shape}", argument="omega")
     if dt is None:
         s = 1j * omega
     else:
@@ -283,6 +313,27 @@ def frequency_response(
     return FrequencyResponse(omega=omega, response=G[..., 0], outputs=outputs, dt=dt)
 
 
+def _check_omega(omega) -> None:
+    """Refuse a concrete ``omega`` [rad/s] with a NaN, infinite or negative entry (a traced
+    one passes unchecked)."""
+    if isinstance(omega, jax.core.Tracer):
+        return
+    try:
+        values = np.asarray(omega)
+    except Exception:  # an arbitrary object: numpy's errors vary
+        values = None
+    if values is None or values.dtype.kind not in "iuf":
+        raise ArgumentError(f"omega must be real frequencies in rad/s, got {omega!r}",
+                            argument="omega")
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.isfinite(values) & (values >= 0))
+    if np.any(bad):
+        i = np.unravel_index(int(np.argmax(bad)), values.shape)
+        where = f" at index {i[0] if len(i) == 1 else i}" if values.ndim else ""
+        raise ArgumentError(f"omega must be finite frequencies >= 0 rad/s, got "
+                            f"{float(values[i])!r}{where}", argument="omega")
+
+
 def zeros(system: Params | LinearModel, *, gravity: bool = True) -> dict[str, np.ndarray]:
     """Finite zeros [1/s] of each output's transfer function from the voltage.
 
@@ -295,7 +346,7 @@ def zeros(system: Params | LinearModel, *, gravity: bool = True) -> dict[str, np
     A, B = np.asarray(lin.A, float), np.asarray(lin.B, float)
     C, D = np.asarray(lin.C, float), np.asarray(lin.D, float)
     if A.ndim != 2:
-        raise ValueError("zeros needs an unbatched system")
+        raise ArgumentError("zeros needs an unbatched system", argument="system")
     scale = max(1.0, float(np.max(np.abs(np.linalg.eigvals(A)))))
     names = OUTPUT_NAMES if C.shape[0] == len(OUTPUT_NAMES) else [f"y{i}" for i in range(len(C))]
     result = {}
@@ -338,12 +389,13 @@ def resonances(
     """
     lo, hi = band_hz
     if not 0 < lo < hi:
-        raise ValueError(f"band_hz must be (low, high) with 0 < low < high, got {band_hz}")
+        raise ArgumentError(f"band_hz must be (low, high) with 0 < low < high, got {band_hz}",
+                            argument="band_hz")
     lin = _state_space(system, gravity)
     f = np.geomspace(lo, hi, points)
     G = np.abs(np.asarray(frequency_response(lin, 2 * np.pi * f).response))
     if G.ndim != 2:
-        raise ValueError("resonances needs an unbatched system")
+        raise ArgumentError("resonances needs an unbatched system", argument="system")
     A, B = np.asarray(lin.A, float), np.asarray(lin.B, float)
     C, D = np.asarray(lin.C, float), np.asarray(lin.D, float)
     eye = np.eye(A.shape[0])
@@ -387,7 +439,7 @@ def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float 
     lin = _state_space(system, gravity)
     A, B = jnp.asarray(lin.A), jnp.asarray(lin.B)
     if A.ndim != 2:
-        raise ValueError("to_control needs an unbatched system")
+        raise ArgumentError("to_control needs an unbatched system", argument="system")
     if dt is not None:
         A, B = zoh_matrices(A, B, dt)
     C = np.asarray(lin.C, float)
@@ -439,7 +491,8 @@ def empirical_frequency_response(
     theta = np.asarray(record.theta, dtype=float)
     alpha = np.asarray(record.alpha, dtype=float)
     if u.ndim != 1 or theta.shape != u.shape or alpha.shape != u.shape:
-        raise ValueError("record must hold one unbatched record: u, theta, alpha of shape (N,)")
+        raise ArgumentError("record must hold one unbatched record: u, theta, alpha of shape "
+                            "(N,)", argument="record")
     dt = getattr(record, "dt", None)
     if dt is None:
         t = np.asarray(record.t, dtype=float)
@@ -447,11 +500,13 @@ def empirical_frequency_response(
     n = u.size
     nperseg = n // 4 if segment_length is None else int(segment_length)
     if not 16 <= nperseg <= n:
-        raise ValueError(f"segment_length must be between 16 and N = {n}, got {nperseg}")
+        raise ArgumentError(f"segment_length must be between 16 and N = {n}, got {nperseg}",
+                            argument="segment_length")
     if not 0 <= overlap < 1:
-        raise ValueError(f"overlap must be in [0, 1), got {overlap}")
+        raise ArgumentError(f"overlap must be in [0, 1), got {overlap}", argument="overlap")
     if np.std(u) == 0:
-        raise ValueError("the input is constant: it carries no frequency information")
+        raise ArgumentError("the input is constant: it carries no frequency information",
+                            argument="record")
     noverlap = int(overlap * nperseg)
     options = dict(fs=1.0 / dt, window=window, nperseg=nperseg, noverlap=noverlap,
                    detrend=detrend)
@@ -508,6 +563,7 @@ def nonlinear_departure(
     kind: str = "swing",
     duration: float = 3.0,
     dt: float = 0.002,
+    max_samples: float = MAX_STATE_SAMPLES,
 ) -> NonlinearDeparture:
     """Measure the nonlinear model's departure from the hanging-rest linearisation.
 
@@ -515,14 +571,17 @@ def nonlinear_departure(
     ``amplitudes`` (A,) (rad for ``kind="swing"``, V for ``"step"``), as one batch each.
     For a vertical arm the error grows as the amplitude squared at first (sin x ≈ x − x³/6)
     and without bound as a step approaches the critical voltage; with g = 0 and no Coulomb
-    friction it is zero.
+    friction it is zero. ``duration`` and ``dt`` are in s; more than ``max_samples`` state
+    samples per model (A × N × 4) are refused (:class:`~sysid.WorkLimitError`).
     """
     a = np.asarray(amplitudes, dtype=float)
     if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)) or np.any(a == 0):
-        raise ValueError("amplitudes must be a non-empty 1-D array of finite, non-zero values")
+        raise ArgumentError("amplitudes must be a non-empty 1-D array of finite, non-zero "
+                            "values", argument="amplitudes")
     if kind not in ("swing", "step"):
-        raise ValueError(f"kind must be 'swing' or 'step', got {kind!r}")
-    n = int(round(duration / dt)) + 1
+        raise ArgumentError(f"kind must be 'swing' or 'step', got {kind!r}", argument="kind")
+    n = _record_length(duration, dt, samples_per_step=4 * a.size, max_samples=max_samples,
+                       what=f"{a.size} records")
     x0 = np.zeros((a.size, 4))
     u = np.zeros((a.size, n))
     if kind == "swing":

@@ -30,10 +30,12 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .analysis import step_metrics
+from .errors import ArgumentError, ParamsError, WorkLimitError
+from .limits import MAX_GRID_PLANTS, MAX_STATE_SAMPLES, check_work
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
-from .params import Params
+from .params import PARAM_NAMES, Params
 from .shaping import Shaper, shape_command
-from .simulate import SimulationError, discretize
+from .simulate import SimulationError, check_dt, discretize
 
 PLANTS = ("linear", "nonlinear")
 VELOCITIES = ("exact", "filtered")
@@ -213,28 +215,31 @@ def closed_loop(
     a state becomes non-finite (inside a caller's jit: an equinox runtime error).
     """
     if plant not in PLANTS:
-        raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
+        raise ArgumentError(f"plant must be one of {PLANTS}, got {plant!r}", argument="plant")
     if velocity not in VELOCITIES:
-        raise ValueError(f"velocity must be one of {VELOCITIES}, got {velocity!r}")
+        raise ArgumentError(f"velocity must be one of {VELOCITIES}, got {velocity!r}",
+                            argument="velocity")
     for name, value in (("dt", dt), ("vmax", vmax), ("filter_hz", filter_hz),
                         ("filter_zeta", filter_zeta)):
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if not (_is_real(value) and math.isfinite(value) and value > 0):
+            raise ArgumentError(f"{name} must be a positive number, got {value!r}",
+                                argument=name)
     if filter_hz >= 0.5 / dt:
-        raise ValueError(f"filter_hz {filter_hz} must be below the Nyquist frequency "
-                         f"{0.5 / dt:g} Hz")
+        raise ArgumentError(f"filter_hz {filter_hz} must be below the Nyquist frequency "
+                            f"{0.5 / dt:g} Hz", argument="filter_hz")
     if substeps is not None and not (isinstance(substeps, int) and substeps >= 0):
-        raise ValueError(f"substeps must be an integer >= 1, ADAPTIVE (0) or None, got "
-                         f"{substeps!r}")
+        raise ArgumentError(f"substeps must be an integer >= 1, ADAPTIVE (0) or None, got "
+                            f"{substeps!r}", argument="substeps")
     reference = jnp.asarray(reference)
     if not jnp.issubdtype(reference.dtype, jnp.floating):
         reference = reference.astype(jnp.result_type(float))
     if reference.ndim == 0 or reference.shape[-1] < 2:
-        raise ValueError(f"reference must have a time axis of at least 2 samples, got shape "
-                         f"{reference.shape}")
+        raise ArgumentError(f"reference must have a time axis of at least 2 samples, got shape "
+                            f"{reference.shape}", argument="reference")
     gains = jnp.asarray(gains, reference.dtype)
     if gains.shape[-1:] != (4,):
-        raise ValueError(f"gains must have shape (..., 4), got {gains.shape}")
+        raise ArgumentError(f"gains must have shape (..., 4), got {gains.shape}",
+                            argument="gains")
     x0 = jnp.zeros(4, reference.dtype) if x0 is None else jnp.asarray(x0, reference.dtype)
     tries = [substeps] if substeps is not None else (
         [1] if plant == "linear" else [1, ADAPTIVE])
@@ -262,11 +267,45 @@ def closed_loop(
     return ClosedLoop(t=t, reference=jnp.broadcast_to(reference, u.shape), x=x, u=u)
 
 
-def step_reference(step: float, duration: float, dt: float, *, shaper=None) -> Array:
-    """A hub reference stepping to ``step`` rad at t = 0, ``round(duration/dt) + 1`` samples,
-    shaped by a :class:`~sysid.shaping.Shaper` when given (the shaped command is exact for
-    impulse times on the sample grid; see :func:`~sysid.shaping.shape_command`)."""
-    return _step_reference(float(step), int(round(duration / dt)) + 1, dt, shaper)
+def _is_real(value: object) -> bool:
+    """Whether ``value`` is one concrete real number (a bool or a string is not)."""
+    if isinstance(value, bool | str | bytes) or isinstance(value, jax.core.Tracer):
+        return False
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return False
+    return np.asarray(value).dtype.kind in "iuf"
+
+
+def _samples(duration: float, dt: float, *, name: str, per_sample: float, max_samples: float,
+             what: str) -> int:
+    """round(``duration``/``dt``) + 1 samples [s / s], after checking both and that
+    ``per_sample`` state samples per time sample stay within ``max_samples``."""
+    if not (_is_real(duration) and math.isfinite(duration) and duration > 0):
+        raise ArgumentError(f"{name} must be a positive, finite number of seconds, got "
+                            f"{duration!r}", argument=name)
+    check_dt(dt)
+    steps = float(duration) / float(dt)
+    check_work((steps + 1) * per_sample, what=f"{what} of {float(duration):g} s at dt = "
+               f"{float(dt):g} s", argument=f"{name}/dt", limit=max_samples)
+    return int(round(steps)) + 1
+
+
+def step_reference(step: float, duration: float, dt: float, *, shaper=None,
+                   max_samples: float = MAX_STATE_SAMPLES) -> Array:
+    """A hub reference stepping to ``step`` rad at t = 0, ``round(duration/dt) + 1`` samples
+    (``duration`` and ``dt`` in s), shaped by a :class:`~sysid.shaping.Shaper` when given
+    (the shaped command is exact for impulse times on the sample grid; see
+    :func:`~sysid.shaping.shape_command`). A reference whose loop would need more than
+    ``max_samples`` state samples (4 per time sample) is refused before it is allocated
+    (:class:`~sysid.WorkLimitError`, argument ``"duration/dt"``)."""
+    if not (_is_real(step) and math.isfinite(step)):
+        raise ArgumentError(f"step must be a finite number of rad, got {step!r}",
+                            argument="step")
+    n = _samples(duration, dt, name="duration", per_sample=4, max_samples=max_samples,
+                 what="a step reference")
+    return _step_reference(float(step), n, dt, shaper)
 
 
 def loop_mode(params: Params, gains: ArrayLike) -> tuple[float, float]:
@@ -278,7 +317,8 @@ def loop_mode(params: Params, gains: ArrayLike) -> tuple[float, float]:
     poles = np.linalg.eigvals(np.asarray(lin.A, float) - np.asarray(lin.B, float) @ gains[None])
     pairs = poles[poles.imag > 1e-9]
     if pairs.size == 0:
-        raise ValueError("the closed loop has no oscillatory pole pair to shape")
+        raise ArgumentError("the closed loop has no oscillatory pole pair to shape",
+                            argument="gains")
     pair = pairs[np.argmin(-pairs.real / np.abs(pairs))]
     return float(abs(pair)), float(-pair.real / abs(pair))
 
@@ -377,22 +417,50 @@ def place(params: Params, poles: ArrayLike, *, dt: float | None = None) -> np.nd
 # --- gradient tuning -------------------------------------------------------------------------
 
 
-def grid_samples(params: Params, spreads: dict[str, float], *, levels: int = 3) -> Params:
+def grid_samples(params: Params, spreads: dict[str, float], *, levels: int = 3,
+                 max_plants: int = MAX_GRID_PLANTS) -> Params:
     """A batched :class:`~sysid.params.Params` on the grid of each named parameter scaled by
-    ``levels`` factors evenly spaced in [1 − s, 1 + s] (s = ``spreads[name]``): with the
-    defaults the 3ⁿ grid {0.8, 1, 1.2}ⁿ for spreads of 0.2. The nominal point is included
-    when ``levels`` is odd."""
+    ``levels`` factors evenly spaced in [1 − s, 1 + s] (s = ``spreads[name]``, a fraction in
+    (0, 1)): with the defaults the 3ⁿ grid {0.8, 1, 1.2}ⁿ for spreads of 0.2. The nominal
+    point is included when ``levels`` is odd.
+
+    Refused before anything is built: a grid of more than ``max_plants`` plants
+    (``levels`` ** len(spreads); :class:`~sysid.WorkLimitError`, argument ``"spreads"``),
+    and a grid value that breaks a physical law, such as an efficiency above 1
+    (:class:`~sysid.ParamsError` naming the parameter, the nominal value and the spread).
+    """
     if not spreads:
-        raise ValueError("spreads must name at least one parameter")
-    if levels < 2:
-        raise ValueError(f"levels must be >= 2, got {levels}")
+        raise ArgumentError("spreads must name at least one parameter", argument="spreads")
+    if isinstance(levels, bool) or not isinstance(levels, int | np.integer) or levels < 2:
+        raise ArgumentError(f"levels must be an integer >= 2, got {levels!r}", argument="levels")
+    for name, spread in spreads.items():
+        if name not in PARAM_NAMES:
+            raise ArgumentError(f"unknown parameter {name!r} in spreads (known: "
+                                f"{', '.join(PARAM_NAMES)})", argument="spreads")
+        if not (_is_real(spread) and 0 < spread < 1):
+            raise ArgumentError(f"spread of {name} must be a fraction in (0, 1), got {spread!r}",
+                                argument="spreads")
+    plants = float(levels) ** len(spreads)
+    if not plants <= max_plants:
+        raise WorkLimitError(f"spreads: a grid of {levels} levels of {len(spreads)} parameters "
+                             f"({', '.join(spreads)}) has {plants:.4g} plants, past the ceiling "
+                             f"of {max_plants:.4g} (spread fewer parameters, or raise the "
+                             "ceiling with max_plants=)", argument="spreads", requested=plants,
+                             limit=float(max_plants))
     axes = []
     for name, spread in spreads.items():
-        if name not in Params.__dataclass_fields__:
-            raise ValueError(f"unknown parameter {name!r} in spreads")
-        if not 0 < spread < 1:
-            raise ValueError(f"spread of {name} must be a fraction in (0, 1), got {spread}")
-        axes.append(float(getattr(params, name)) * np.linspace(1 - spread, 1 + spread, levels))
+        nominal = np.asarray(getattr(params, name), dtype=float)
+        if nominal.shape != ():
+            raise ArgumentError(f"grid_samples needs an unbatched params; {name!r} has shape "
+                                f"{nominal.shape}", argument="params")
+        axis = float(nominal) * np.linspace(1 - spread, 1 + spread, int(levels))
+        try:
+            params.replace(**{name: axis})
+        except ParamsError as err:
+            raise ParamsError(f"spreads: {name} = {float(nominal):g} with spread {spread:g} "
+                              f"gives {axis.min():g} .. {axis.max():g} on the grid, and "
+                              f"{str(err).removeprefix('Params: ')}", argument="spreads") from None
+        axes.append(axis)
     mesh = [m.ravel() for m in np.meshgrid(*axes, indexing="ij")]
     return params.replace(**dict(zip(spreads, mesh, strict=True)))
 
@@ -511,6 +579,7 @@ def tune(
     max_rounds: int = 24,
     tolerance: float = 0.002,
     progress=None,
+    max_samples: float = MAX_STATE_SAMPLES,
 ) -> TuneResult:
     """Tune K by gradient descent for the fastest tip settling under the constraints.
 
@@ -536,36 +605,45 @@ def tune(
     (non-negative, summing to 1), from two starts: the given shaper with the initial gains,
     and a nearly transparent copy of it with the gains tuned without a shaper — so the
     co-design is never worse than tuning K alone. ``progress`` is called with a dict after
-    each solve.
+    each solve. A horizon whose loop over the design set would need more than
+    ``max_samples`` state samples (time samples × plants × 4) is refused before any work
+    (:class:`~sysid.WorkLimitError`, argument ``"horizon/dt"``).
     """
     import time
 
     start_time = time.perf_counter()
-    if not (math.isfinite(step) and step != 0):
-        raise ValueError(f"step must be a non-zero number of rad, got {step}")
+    if not (_is_real(step) and math.isfinite(step) and step != 0):
+        raise ArgumentError(f"step must be a non-zero number of rad, got {step}",
+                            argument="step")
     for name, value in (("horizon", horizon), ("max_alpha_deg", max_alpha_deg),
                         ("max_overshoot_pct", max_overshoot_pct), ("tolerance", tolerance),
                         ("dt", dt), ("vmax", vmax)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be positive, got {value}")
+        if not (_is_real(value) and math.isfinite(value) and value > 0):
+            raise ArgumentError(f"{name} must be positive, got {value}", argument=name)
     if not 0 < band < 1:
-        raise ValueError(f"band must be a fraction in (0, 1), got {band}")
-    if stability_margin < 0:
-        raise ValueError(f"stability_margin must be >= 0, got {stability_margin}")
+        raise ArgumentError(f"band must be a fraction in (0, 1), got {band}", argument="band")
+    if not stability_margin >= 0:
+        raise ArgumentError(f"stability_margin must be >= 0, got {stability_margin}",
+                            argument="stability_margin")
     if velocity not in VELOCITIES:
-        raise ValueError(f"velocity must be one of {VELOCITIES}, got {velocity!r}")
+        raise ArgumentError(f"velocity must be one of {VELOCITIES}, got {velocity!r}",
+                            argument="velocity")
     if plant not in PLANTS:
-        raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
+        raise ArgumentError(f"plant must be one of {PLANTS}, got {plant!r}", argument="plant")
     if not (isinstance(design_substeps, int) and design_substeps >= 1):
-        raise ValueError(f"design_substeps must be an integer >= 1, got {design_substeps!r}")
+        raise ArgumentError(f"design_substeps must be an integer >= 1, got {design_substeps!r}",
+                            argument="design_substeps")
     if co_design and shaper is None:
-        raise ValueError("co_design needs a starting shaper")
+        raise ArgumentError("co_design needs a starting shaper", argument="shaper")
+    plants = math.prod(jnp.broadcast_shapes(*(np.shape(v) for v in jax.tree.leaves(
+        params if samples is None else samples))))
+    n = _samples(horizon, dt, name="horizon", per_sample=4 * max(plants, 1),
+                 max_samples=max_samples, what=f"a tuning loop over {max(plants, 1)} plant(s)")
     design_set = params if samples is None else samples
     design_set = jax.tree.map(lambda v: jnp.atleast_1d(jnp.asarray(v, float)), design_set)
-    n = int(round(horizon / dt)) + 1
     k0 = lqr(params) if init is None else np.asarray(init, float)
     if k0.shape != (4,):
-        raise ValueError(f"init must be 4 gains, got shape {k0.shape}")
+        raise ArgumentError(f"init must be 4 gains, got shape {k0.shape}", argument="init")
     scale = jnp.asarray(np.where(np.abs(k0) > 1e-6, k0, 1.0))
     ad, bd = discretize(design_set, dt)
     ad, bd = ad.reshape(-1, 4, 4), bd.reshape(-1, 4)

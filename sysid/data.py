@@ -16,14 +16,17 @@ import dataclasses
 import json
 import math
 import os
+import re
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .errors import ArgumentError
 from .errors import DataError as DataError
-from .params import Params
+from .params import PARAM_NAMES, Params
 from .simulate import simulate
 
 SIGNALS: tuple[str, ...] = ("t", "u", "theta", "alpha")
@@ -73,7 +76,10 @@ class Experiment:
             object.__setattr__(self, name, array)
         shapes = {name: getattr(self, name).shape for name in SIGNALS}
         if len(set(shapes.values())) != 1 or len(shapes["t"]) != 1:
-            raise ValueError(f"t, u, theta and alpha must be 1-D of one length, got {shapes}")
+            culprit = "t" if len(shapes["t"]) != 1 else next(
+                name for name in SIGNALS if shapes[name] != shapes["t"])
+            raise ArgumentError(f"t, u, theta and alpha must be 1-D of one length, got {shapes}",
+                                argument=culprit)
         object.__setattr__(self, "dt", float(self.dt))
         object.__setattr__(self, "metadata", dict(self.metadata))
 
@@ -92,30 +98,52 @@ class Experiment:
 
 
 def parse_columns(text: str) -> dict[str, str]:
-    """``"t=time,u=Vm,theta=hub,alpha=defl"`` → ``{"t": "time", ...}`` (any subset of names)."""
+    """``"t=time,u=Vm,theta=hub,alpha=defl"`` → ``{"t": "time", ...}`` (any subset of names).
+
+    Raises :class:`DataError` for a malformed item, an unknown signal, a signal mapped twice
+    or two signals mapped to one column.
+    """
     mapping: dict[str, str] = {}
     for item in text.split(","):
         ours, sep, theirs = (part.strip() for part in item.partition("="))
         if not sep or not ours or not theirs:
-            raise DataError(f"columns {text!r}: expected NAME=COLUMN[,NAME=COLUMN], got {item!r}")
+            raise DataError(f"columns {text!r}: expected NAME=COLUMN[,NAME=COLUMN], got {item!r}",
+                            argument="columns")
         if ours not in SIGNALS:
             raise DataError(f"columns {text!r}: unknown signal {ours!r} "
-                            f"(signals: {', '.join(SIGNALS)})")
+                            f"(signals: {', '.join(SIGNALS)})", argument="columns")
         if ours in mapping:
-            raise DataError(f"columns {text!r}: signal {ours!r} is mapped twice")
+            raise DataError(f"columns {text!r}: signal {ours!r} is mapped twice",
+                            argument="columns")
         mapping[ours] = theirs
+    _check_distinct(mapping, f"columns {text!r}")
     return mapping
 
 
+def _check_distinct(mapping: Mapping[str, str], where: str) -> None:
+    """Refuse two of our signals read from one file column."""
+    seen: dict[str, str] = {}
+    for ours, theirs in mapping.items():
+        if theirs in seen:
+            raise DataError(f"{where}: signals {seen[theirs]!r} and {ours!r} are both mapped to "
+                            f"the file's column {theirs!r} (map each signal to its own column; "
+                            "an unmapped signal reads the column of its own name)",
+                            argument="columns")
+        seen[theirs] = ours
+
+
 def _column_names(columns: Mapping[str, str] | str | None) -> dict[str, str]:
-    """Our signal name → the file's column name, defaults filled in."""
+    """Our signal name → the file's column name, defaults filled in (each column once)."""
     if columns is None:
         return {name: name for name in SIGNALS}
     given = parse_columns(columns) if isinstance(columns, str) else dict(columns)
-    unknown = sorted(set(given) - set(SIGNALS))
+    unknown = sorted(set(given) - set(SIGNALS), key=str)
     if unknown:
-        raise DataError(f"columns: unknown signal {unknown[0]!r} (signals: {', '.join(SIGNALS)})")
-    return {name: str(given.get(name, name)) for name in SIGNALS}
+        raise DataError(f"columns: unknown signal {unknown[0]!r} (signals: {', '.join(SIGNALS)})",
+                        argument="columns")
+    names = {name: str(given.get(name, name)) for name in SIGNALS}
+    _check_distinct(names, f"columns {columns!r}")
+    return names
 
 
 # --- loading ---------------------------------------------------------------------------------
@@ -138,19 +166,21 @@ def load_experiment(
     """
     path = Path(path)
     if units not in ANGLE_UNITS:
-        raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}")
+        raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}",
+                        argument="units")
     if not (math.isfinite(time_tolerance) and time_tolerance >= 0):
         raise DataError(f"{path}: time_tolerance must be a finite number >= 0, "
-                        f"got {time_tolerance!r}")
+                        f"got {time_tolerance!r}", argument="time_tolerance")
     names = _column_names(columns)
     readers = {".csv": _read_csv, ".npz": _read_npz, ".mat": _read_mat}
     suffix = path.suffix.lower()
     if suffix not in readers:
-        raise DataError(f"{path}: unknown file type {path.suffix!r} (expected .csv, .npz or .mat)")
+        raise DataError(f"{path}: unknown file type {path.suffix!r} (expected .csv, .npz or .mat)",
+                        argument="path")
     if path.is_dir():
-        raise DataError(f"{path}: is a folder, not a file")
+        raise DataError(f"{path}: is a folder, not a file", argument="path")
     if not path.exists():
-        raise DataError(f"{path}: file not found")
+        raise DataError(f"{path}: file not found", argument="path")
     signals = readers[suffix](path, names)
     if units == "deg":
         signals["theta"] = np.deg2rad(signals["theta"])
@@ -172,18 +202,66 @@ def sidecar_path(path: str | os.PathLike) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def read_sidecar(path: str | os.PathLike) -> Any | None:
-    """The content of the log's JSON sidecar, or None when there is none."""
+_JSON_KINDS = {dict: "object", list: "array", str: "string", bool: "boolean", int: "number",
+               float: "number", type(None): "null"}
+
+
+def _json_kind(value: object) -> str:
+    return _JSON_KINDS.get(type(value), type(value).__name__)
+
+
+def _short(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def read_sidecar(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The content of the log's JSON sidecar, or None when there is none.
+
+    The sidecar must be a JSON object; its ``params``, when present, an object mapping
+    parameter names to finite numbers (the true values of a synthetic log). Anything else
+    raises :class:`DataError` naming the sidecar and the key, before any work is done.
+    """
     side = sidecar_path(path)
     if not side.is_file():
         return None
     try:
-        return json.loads(side.read_text(encoding="utf-8"))
+        text = side.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{side}: cannot read the sidecar ({err})", argument="sidecar") from None
+    try:
+        content = json.loads(text)
     except json.JSONDecodeError as err:
         raise DataError(f"{side}: not valid JSON (line {err.lineno}, column {err.colno}: "
-                        f"{err.msg})") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{side}: cannot read the sidecar ({err})") from None
+                        f"{err.msg})", argument="sidecar") from None
+    except RecursionError:
+        raise DataError(f"{side}: not a valid sidecar (JSON nested too deeply to parse)",
+                        argument="sidecar") from None
+    except ValueError as err:  # e.g. an integer literal past Python's digit limit
+        raise DataError(f"{side}: not valid JSON ({err})".replace("\n", " "),
+                        argument="sidecar") from None
+    if not isinstance(content, dict):
+        raise DataError(f"{side}: the sidecar must be a JSON object, got a JSON "
+                        f"{_json_kind(content)}", argument="sidecar")
+    if "params" in content:
+        params = content["params"]
+        if not isinstance(params, dict):
+            raise DataError(f"{side}: key 'params' must be a JSON object of parameter values, "
+                            f"got a JSON {_json_kind(params)}", argument="sidecar")
+        for key, value in params.items():
+            if key not in PARAM_NAMES:
+                raise DataError(f"{side}: params key {key!r} is not a parameter name (known: "
+                                f"{', '.join(PARAM_NAMES)})", argument="sidecar")
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            try:
+                finite = number and math.isfinite(value)
+            except OverflowError:  # an integer past float's range
+                finite = False
+            if not finite:
+                shown = _short(repr(value)) if number or isinstance(value, str) else (
+                    f"a JSON {_json_kind(value)}")
+                raise DataError(f"{side}: params key {key!r} must be a finite number, got "
+                                f"{shown}", argument="sidecar")
+    return content
 
 
 def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
@@ -195,8 +273,10 @@ def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
 def read_csv_columns(path: str | os.PathLike, names: Mapping[str, str]) -> dict[str, np.ndarray]:
     """The named columns of a CSV file with a header row, as float arrays (one per sample).
 
-    ``names`` maps our names to the file's column names. Every cell must be a finite number;
-    a problem raises :class:`DataError` naming the file, the column and the row.
+    ``names`` maps our names to the file's column names. Every data row must have as many
+    cells as the header row (blank lines carry no sample) and every cell read must be a
+    finite number with a decimal point (not a decimal comma); a problem raises
+    :class:`DataError` naming the file, the row, its line and the column.
     """
     path = Path(path)
     rows: list[tuple[int, list[str]]] = []
@@ -207,18 +287,19 @@ def read_csv_columns(path: str | os.PathLike, names: Mapping[str, str]) -> dict[
                 if any(cell.strip() for cell in row):  # blank lines carry no sample
                     rows.append((reader.line_num, row))
     except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
+        raise DataError(f"{path}: file not found", argument="path") from None
     except IsADirectoryError:
-        raise DataError(f"{path}: is a folder, not a file") from None
+        raise DataError(f"{path}: is a folder, not a file", argument="path") from None
     except UnicodeDecodeError:
-        raise DataError(f"{path}: not a UTF-8 text (CSV) file") from None
+        raise DataError(f"{path}: not a UTF-8 text (CSV) file", argument="path") from None
     except csv.Error as err:
-        raise DataError(f"{path}: not valid CSV near line {reader.line_num} ({err})") from None
+        raise DataError(f"{path}: not valid CSV near line {reader.line_num} ({err})",
+                        argument="path") from None
     except OSError as err:
-        raise DataError(f"{path}: cannot read the file ({err.strerror})") from None
+        raise DataError(f"{path}: cannot read the file ({err.strerror})", argument="path") from None
     if not rows:
         raise DataError(f"{path}: the file is empty (expected a header row naming the columns "
-                        f"{', '.join(names.values())}, then one row per sample)")
+                        f"{', '.join(names.values())}, then one row per sample)", argument="path")
     header = [cell.strip() for cell in rows[0][1]]
     data = rows[1:]
     indices: dict[str, tuple[int, str]] = {}
@@ -227,40 +308,103 @@ def read_csv_columns(path: str | os.PathLike, names: Mapping[str, str]) -> dict[
         if header.count(theirs) != 1:
             problem = "appears more than once" if theirs in header else "is missing"
             raise DataError(f"{path}: column {label!r} {problem} in the header row "
-                            f"(columns: {', '.join(repr(c) for c in header)})")
+                            f"(columns: {', '.join(repr(c) for c in header)})", argument="path")
         indices[ours] = header.index(theirs), label
+    width = len(header)
     out = {ours: np.empty(len(data)) for ours in names}
     for k, (line, row) in enumerate(data):
+        if len(row) != width:
+            counts = f"the row has {len(row)} cells, the header row {width}"
+            for _, (index, label) in indices.items():
+                if len(row) <= index or not row[index].strip():
+                    raise DataError(f"{path}: row {k + 1} (line {line}), column {label!r}: no "
+                                    f"value ({counts})", argument="path")
+            hint = ""
+            if len(row) > width and _split_decimal(row):
+                hint = "; a decimal comma? write 0.5 or quote the cell"
+            raise DataError(f"{path}: row {k + 1} (line {line}): {counts} "
+                            f"({', '.join(repr(c) for c in header)}){hint}", argument="path")
         for ours, (index, label) in indices.items():
             at = f"{path}: row {k + 1} (line {line}), column {label!r}"
-            if len(row) <= index or not row[index].strip():
-                raise DataError(f"{at}: no value")
+            cell = row[index]
+            if not cell.strip():
+                raise DataError(f"{at}: no value", argument="path")
             try:
-                value = float(row[index])
+                value = float(cell)
             except ValueError:
-                raise DataError(f"{at}: {row[index]!r} is not a number") from None
+                if _DECIMAL_COMMA.fullmatch(cell):
+                    raise DataError(f"{at}: {cell!r} uses a decimal comma; write "
+                                    f"{cell.strip().replace(',', '.')} (a point is the decimal "
+                                    "separator)", argument="path") from None
+                raise DataError(f"{at}: {cell!r} is not a number", argument="path") from None
             if not math.isfinite(value):
-                raise DataError(f"{at}: {row[index]!r} is not finite")
+                raise DataError(f"{at}: {cell!r} is not finite", argument="path")
             out[ours][k] = value
     return out
 
 
+_DECIMAL_COMMA = re.compile(r"\s*[+-]?(\d+,\d*|,\d+)([eE][+-]?\d+)?\s*")
+"""A number written with a decimal comma, e.g. ``0,5`` or ``-1,25e-3``."""
+
+_INTEGER = re.compile(r"\s*[+-]?\d+\s*")
+_DIGITS = re.compile(r"\d+([eE][+-]?\d+)?\s*")
+
+
+def _split_decimal(row: list[str]) -> bool:
+    """Whether two neighbouring cells look like one number split at a decimal comma
+    (``0,5`` written unquoted: an integer cell followed by a cell of digits)."""
+    return any(_INTEGER.fullmatch(a) and _DIGITS.fullmatch(b)
+               for a, b in zip(row, row[1:], strict=False))
+
+
+def _reason(err: BaseException) -> str:
+    """One line saying why a foreign reader failed."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return _short(text, 200)
+
+
 def _read_npz(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    unreadable = f"{path}: not a readable .npz archive"
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        loaded = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise DataError(f"{unreadable} ({_reason(err)})", argument="path") from None
+    except Exception as err:  # numpy and zipfile may raise other types on a damaged file
+        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
+                        argument="path") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy array under a .npz name
+        shape = getattr(loaded, "shape", None)
+        raise DataError(f"{unreadable}: it holds one .npy array (shape {shape}), not named "
+                        "arrays (write it with numpy.savez(path, t=..., u=..., theta=..., "
+                        "alpha=...))", argument="path")
+    try:
+        with loaded as archive:
             arrays = {key: archive[key] for key in archive.files}
-    except (ValueError, OSError, EOFError) as err:
-        raise DataError(f"{path}: not a readable .npz archive ({err})") from None
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise DataError(f"{unreadable} ({_reason(err)})", argument="path") from None
+    except Exception as err:  # e.g. zlib.error from a damaged member
+        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
+                        argument="path") from None
     return _named_arrays(path, arrays, names, kind="array")
 
 
-def _read_mat(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+def _loadmat(path: Path, argument: str = "path") -> dict[str, Any]:
+    """``scipy.io.loadmat(path)``, any failure to read it one :class:`DataError` line."""
     import scipy.io
+    from scipy.io.matlab import MatReadError
 
+    unreadable = f"{path}: not a readable MATLAB .mat file"
     try:
-        variables = scipy.io.loadmat(path)
-    except (ValueError, OSError, TypeError, NotImplementedError) as err:
-        raise DataError(f"{path}: not a readable MATLAB .mat file ({err})") from None
+        return scipy.io.loadmat(path)
+    except (MatReadError, ValueError, OSError, TypeError, NotImplementedError, EOFError) as err:
+        raise DataError(f"{unreadable} ({_reason(err)})", argument=argument) from None
+    except Exception as err:  # scipy's readers raise other types on damaged files
+        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
+                        argument=argument) from None
+
+
+def _read_mat(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
+    variables = _loadmat(path)
     variables = {k: v for k, v in variables.items() if not k.startswith("__")}
     return _named_arrays(path, variables, names, kind="variable")
 
@@ -270,36 +414,40 @@ def _named_arrays(path: Path, arrays: dict[str, Any], names: dict[str, str], *,
     """Our signals from a file's named arrays: 1-D, or row or column vectors, all finite."""
     if not arrays:
         raise DataError(f"{path}: the file is empty (expected {kind}s "
-                        f"{', '.join(names.values())})")
+                        f"{', '.join(names.values())})", argument="path")
     out: dict[str, np.ndarray] = {}
     for ours, theirs in names.items():
         label = theirs if theirs == ours else f"{theirs} ({ours})"
         if theirs not in arrays:
             raise DataError(f"{path}: {kind} {label!r} is missing "
-                            f"({kind}s: {', '.join(repr(k) for k in sorted(arrays))})")
+                            f"({kind}s: {', '.join(repr(k) for k in sorted(arrays))})",
+                            argument="path")
         raw = np.asarray(arrays[theirs])
         if raw.ndim > 2 or (raw.ndim == 2 and min(raw.shape) > 1):
-            raise DataError(f"{path}: {kind} {label!r} has shape {raw.shape}; expected a vector")
+            raise DataError(f"{path}: {kind} {label!r} has shape {raw.shape}; expected a vector",
+                            argument="path")
         if raw.dtype.kind not in "iuf":
-            raise DataError(f"{path}: {kind} {label!r} is not numeric (dtype {raw.dtype})")
+            raise DataError(f"{path}: {kind} {label!r} is not numeric (dtype {raw.dtype})",
+                            argument="path")
         values = raw.astype(float).ravel()
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             raise DataError(f"{path}: row {bad[0] + 1}, {kind} {label!r}: value "
-                            f"{float(values[bad[0]])!r} is not finite")
+                            f"{float(values[bad[0]])!r} is not finite", argument="path")
         out[ours] = values
     lengths = {ours: len(values) for ours, values in out.items()}
     for ours, length in lengths.items():
         if length != lengths["t"]:
             raise DataError(f"{path}: {kind} {names[ours]!r} ({ours}) has {length} samples but "
-                            f"{kind} {names['t']!r} (t) has {lengths['t']}")
+                            f"{kind} {names['t']!r} (t) has {lengths['t']}", argument="path")
     _check_count(path, lengths["t"])
     return out
 
 
 def _check_count(path: Path, count: int) -> None:
     if count < MIN_SAMPLES:
-        raise DataError(f"{path}: has {count} samples; at least {MIN_SAMPLES} are needed")
+        raise DataError(f"{path}: has {count} samples; at least {MIN_SAMPLES} are needed",
+                        argument="path")
 
 
 def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> float:
@@ -309,7 +457,8 @@ def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> flo
     if bad.size:
         k = bad[0] + 1  # 0-based index of the offending sample
         raise DataError(f"{path}: row {k + 1}, column {column!r}: time {float(t[k])!r} s is not "
-                        f"after the previous row's {float(t[k - 1])!r} s (times must increase)")
+                        f"after the previous row's {float(t[k - 1])!r} s (times must increase)",
+                        argument="path")
     median = float(np.median(steps))
     deviation = np.abs(steps - median) / median
     worst = int(np.argmax(deviation))
@@ -318,7 +467,7 @@ def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> flo
             f"{path}: column {column!r}: time is not uniformly sampled: the step from row "
             f"{worst + 1} to row {worst + 2} is {float(steps[worst])!r} s against a median step "
             f"of {median!r} s (relative deviation {deviation[worst]:.3g} > tolerance "
-            f"{tolerance:g}; resample the log, or pass a larger time_tolerance)")
+            f"{tolerance:g}; resample the log, or pass a larger time_tolerance)", argument="path")
     return float((t[-1] - t[0]) / (len(t) - 1))
 
 
@@ -369,33 +518,34 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
     and ``data_alpha`` [t s, alpha deg]; angles are converted to rad. ``metadata`` names the
     source and holds ``theta_ref`` (N,) rad, the closed loop's reference.
     """
-    import scipy.io
-
     folder = Path(folder)
     tables: dict[str, np.ndarray] = {}
     for name, width in (("data_vm", 2), ("data_theta", 3), ("data_alpha", 2)):
         file = folder / f"{name}.mat"
         if not file.is_file():
-            raise DataError(f"{file}: file not found")
+            raise DataError(f"{file}: file not found", argument="folder")
+        variables = _loadmat(file, "folder")
+        if name not in variables:
+            raise DataError(f"{file}: variable {name!r} is missing", argument="folder")
         try:
-            table = np.asarray(scipy.io.loadmat(file)[name], dtype=float)
-        except KeyError:
-            raise DataError(f"{file}: variable {name!r} is missing") from None
-        except (ValueError, OSError, TypeError) as err:
-            raise DataError(f"{file}: not a readable MATLAB .mat file ({err})") from None
+            table = np.asarray(variables[name], dtype=float)
+        except (ValueError, TypeError) as err:
+            raise DataError(f"{file}: variable {name!r} is not a numeric table ({_reason(err)})",
+                            argument="folder") from None
         if table.ndim != 2 or table.shape[1] != width:
             raise DataError(f"{file}: variable {name!r} has shape {table.shape}; expected "
-                            f"(N, {width})")
+                            f"(N, {width})", argument="folder")
         tables[name] = table
     t = tables["data_vm"][:, 0]
     for name in ("data_theta", "data_alpha"):
         if tables[name].shape[0] != t.shape[0] or not np.allclose(tables[name][:, 0], t):
-            raise DataError(f"{folder / (name + '.mat')}: its times differ from data_vm.mat's")
+            raise DataError(f"{folder / (name + '.mat')}: its times differ from data_vm.mat's",
+                            argument="folder")
     for name, table in tables.items():
         bad = np.argwhere(~np.isfinite(table))
         if bad.size:
             raise DataError(f"{folder / (name + '.mat')}: row {bad[0, 0] + 1}, column "
-                            f"{bad[0, 1] + 1}: value is not finite")
+                            f"{bad[0, 1] + 1}: value is not finite", argument="folder")
     _check_count(folder, t.shape[0])
     dt = _check_time(t, folder / "data_vm.mat", "t", TIME_TOLERANCE)
     metadata = {
@@ -446,8 +596,8 @@ def shipped_log(name: str) -> Path:
     import sys
 
     if name not in SHIPPED_LOGS:
-        raise ValueError(f"unknown shipped log {name!r}; the shipped logs are "
-                         f"{', '.join(SHIPPED_LOGS)}")
+        raise ArgumentError(f"unknown shipped log {name!r}; the shipped logs are "
+                         f"{', '.join(SHIPPED_LOGS)}", argument="name")
     places = [Path(__file__).resolve().parents[1] / "data",
               Path(sys.prefix) / "share" / "sysid" / "data"]
     for folder in places:

@@ -22,7 +22,8 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from .params import Params
+from .errors import ParamsError
+from .params import Params, check_laws
 
 COULOMB_SMOOTHING = 0.02
 """Default ε [rad/s] of the smooth Coulomb sign tanh(θ̇/ε)."""
@@ -204,9 +205,17 @@ class Modes(eqx.Module):
 def modes(params: Params, *, gravity: bool = True) -> Modes:
     """Poles, the three natural frequencies of MODEL.md §3 and the damping of the arm mode.
 
-    Evaluated with numpy (not traceable); ``gravity`` as in :func:`linear_model`.
+    Evaluated with numpy (not traceable); ``gravity`` as in :func:`linear_model`. Raises
+    :class:`~sysid.ParamsError` for a set that breaks a physical law (e.g. one rebuilt by
+    ``jax.tree.map``, which bypasses the check on construction) or whose linear model
+    overflows.
     """
+    check_laws(params, source="modes: params")
     A = np.asarray(linear_model(params, gravity=gravity).A, dtype=float)
+    if not np.all(np.isfinite(A)):
+        raise ParamsError("modes: params: the linear model has non-finite entries (the "
+                          "parameter values are too extreme for float arithmetic)",
+                          argument="params")
     poles = np.linalg.eigvals(A)
     order = np.argsort(-poles.real, axis=-1, kind="stable")
     poles = np.take_along_axis(poles, order, -1)
@@ -237,7 +246,10 @@ def critical_voltage(params: Params) -> Array:
     """Voltage [V] above which a vertical arm has no static equilibrium (∞ when g = 0).
 
     At rest the hub torque bV·V must be carried by gravity: sin(θ+α) = bV V/(m g h) ≤ 1.
+    ∞ too when the motor gives no torque (Kt = 0). Raises :class:`~sysid.ParamsError` for a
+    concrete set that breaks a physical law.
     """
+    check_laws(params, source="critical_voltage: params")
     b_v, _ = motor_gains(params)
     weight = jnp.asarray(params.m) * params.g * params.h
     return jnp.where(weight > 0, weight / b_v, jnp.inf)

@@ -4,6 +4,18 @@ The parameter record is an immutable PyTree (an `equinox.Module`): every field m
 float or an array, and any leading batch axes on the fields broadcast together in the
 simulator (a `Ks` of shape ``(B,)`` simulates ``B`` joints at once). Change a field with
 :meth:`Params.replace`, never by mutation. All values are SI.
+
+Two levels of checking:
+
+- the *physical laws* (finite; inertias, stiffness, gear ratio and resistance > 0; damping,
+  motor constants, mass, length, gravity and friction >= 0; efficiencies in (0, 1]) hold for
+  every :class:`Params`: constructing one, or :meth:`Params.replace`, checks each concrete
+  value (every element of a batched field) and raises :class:`~sysid.ParamsError`. Values
+  traced by ``jit``/``vmap``/``grad`` are not checked (they are not known yet), nor are
+  PyTrees rebuilt by ``jax.tree.map`` (which bypasses construction);
+- the *physical ranges* :data:`PARAM_RANGES`, generous bounds for a bench-top SRV02-class
+  rig, are enforced by :func:`validate` (parameter files, ``--set``); a fitted estimate may
+  leave them, which :func:`out_of_range` reports.
 """
 
 from __future__ import annotations
@@ -16,62 +28,85 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import numpy as np
 from jax.typing import ArrayLike
 
 from .errors import ParamsError as ParamsError
 
 
-def _param(unit: str, meaning: str, *, positive: bool = False, nonnegative: bool = True):
+def _param(unit: str, meaning: str, *, low: float, high: float, positive: bool = False,
+           efficiency: bool = False):
+    """A :class:`Params` field: its unit, meaning, law (``positive``: > 0; ``efficiency``:
+    in (0, 1]; else >= 0) and physical range [``low``, ``high``]."""
     return eqx.field(
-        metadata={"unit": unit, "meaning": meaning, "positive": positive,
-                  "nonnegative": nonnegative or positive}
+        metadata={"unit": unit, "meaning": meaning, "positive": positive or efficiency,
+                  "nonnegative": True, "efficiency": efficiency, "range": (low, high)}
     )
 
 
 class Params(eqx.Module):
     """Parameters of the SRV02 + ROTFLEX model of MODEL.md §2 (all SI).
 
-    Fields (unit — meaning):
+    Fields (unit — meaning; physical range of :data:`PARAM_RANGES`):
 
-    - ``Jh`` (kg m²) — hub inertia about the motor axis, referred to the load shaft.
-    - ``Jl`` (kg m²) — arm (link) inertia about the hinge.
-    - ``Ks`` (N m/rad) — joint stiffness of the spring pair.
-    - ``Beq`` (N m s/rad) — equivalent viscous damping on the hub (without back-EMF).
-    - ``Bl`` (N m s/rad) — viscous damping of the joint deflection.
-    - ``Km`` (V s/rad) — motor back-EMF constant.
-    - ``Kt`` (N m/A) — motor torque constant.
-    - ``Kg`` (1) — gearbox ratio.
-    - ``Rm`` (Ω) — armature resistance.
-    - ``eta_g`` (1) — gearbox efficiency.
-    - ``eta_m`` (1) — motor efficiency.
-    - ``m`` (kg) — arm mass.
-    - ``h`` (m) — hinge-to-centre-of-gravity distance of the arm.
-    - ``g`` (m/s²) — gravity along the arm's swing plane (0 for the horizontal rig).
-    - ``Tc`` (N m) — Coulomb friction torque on the hub (smoothed in the model).
+    - ``Jh`` (kg m²) — hub inertia about the motor axis, referred to the load shaft;
+      > 0, range 1e-7 … 10.
+    - ``Jl`` (kg m²) — arm (link) inertia about the hinge; > 0, range 1e-7 … 10.
+    - ``Ks`` (N m/rad) — joint stiffness of the spring pair; > 0, range 1e-4 … 1e4.
+    - ``Beq`` (N m s/rad) — equivalent viscous damping on the hub (without back-EMF);
+      >= 0, range 0 … 10.
+    - ``Bl`` (N m s/rad) — viscous damping of the joint deflection; >= 0, range 0 … 10.
+    - ``Km`` (V s/rad) — motor back-EMF constant; >= 0, range 0 … 10.
+    - ``Kt`` (N m/A) — motor torque constant; >= 0, range 0 … 10.
+    - ``Kg`` (1) — gearbox ratio; > 0, range 1e-2 … 1e4.
+    - ``Rm`` (Ω) — armature resistance; > 0, range 1e-3 … 1e3.
+    - ``eta_g`` (1) — gearbox efficiency; in (0, 1].
+    - ``eta_m`` (1) — motor efficiency; in (0, 1].
+    - ``m`` (kg) — arm mass; >= 0, range 0 … 100.
+    - ``h`` (m) — hinge-to-centre-of-gravity distance of the arm; >= 0, range 0 … 10.
+    - ``g`` (m/s²) — gravity along the arm's swing plane (0 for the horizontal rig);
+      >= 0, range 0 … 30.
+    - ``Tc`` (N m) — Coulomb friction torque on the hub (smoothed in the model); >= 0,
+      range 0 … 100.
+
+    Construction and :meth:`replace` enforce the laws (the first column) on every concrete
+    value and raise :class:`~sysid.ParamsError` naming the field, its meaning, the first
+    offending value and the law; :func:`validate` also enforces the ranges.
     """
 
-    Jh: ArrayLike = _param("kg m^2", "hub inertia referred to the load shaft", positive=True)
-    Jl: ArrayLike = _param("kg m^2", "arm inertia about the hinge", positive=True)
-    Ks: ArrayLike = _param("N m/rad", "joint stiffness of the spring pair", positive=True)
-    Beq: ArrayLike = _param("N m s/rad", "viscous damping on the hub (without back-EMF)")
-    Bl: ArrayLike = _param("N m s/rad", "viscous damping of the joint deflection")
-    Km: ArrayLike = _param("V s/rad", "motor back-EMF constant")
-    Kt: ArrayLike = _param("N m/A", "motor torque constant")
-    Kg: ArrayLike = _param("1", "gearbox ratio", positive=True)
-    Rm: ArrayLike = _param("ohm", "armature resistance", positive=True)
-    eta_g: ArrayLike = _param("1", "gearbox efficiency")
-    eta_m: ArrayLike = _param("1", "motor efficiency")
-    m: ArrayLike = _param("kg", "arm mass")
-    h: ArrayLike = _param("m", "hinge to centre-of-gravity distance")
-    g: ArrayLike = _param("m/s^2", "gravity in the swing plane (0: horizontal rig)")
-    Tc: ArrayLike = _param("N m", "Coulomb friction torque on the hub")
+    Jh: ArrayLike = _param("kg m^2", "hub inertia referred to the load shaft", positive=True,
+                           low=1e-7, high=10.0)
+    Jl: ArrayLike = _param("kg m^2", "arm inertia about the hinge", positive=True,
+                           low=1e-7, high=10.0)
+    Ks: ArrayLike = _param("N m/rad", "joint stiffness of the spring pair", positive=True,
+                           low=1e-4, high=1e4)
+    Beq: ArrayLike = _param("N m s/rad", "viscous damping on the hub (without back-EMF)",
+                            low=0.0, high=10.0)
+    Bl: ArrayLike = _param("N m s/rad", "viscous damping of the joint deflection",
+                           low=0.0, high=10.0)
+    Km: ArrayLike = _param("V s/rad", "motor back-EMF constant", low=0.0, high=10.0)
+    Kt: ArrayLike = _param("N m/A", "motor torque constant", low=0.0, high=10.0)
+    Kg: ArrayLike = _param("1", "gearbox ratio", positive=True, low=1e-2, high=1e4)
+    Rm: ArrayLike = _param("ohm", "armature resistance", positive=True, low=1e-3, high=1e3)
+    eta_g: ArrayLike = _param("1", "gearbox efficiency", efficiency=True, low=0.0, high=1.0)
+    eta_m: ArrayLike = _param("1", "motor efficiency", efficiency=True, low=0.0, high=1.0)
+    m: ArrayLike = _param("kg", "arm mass", low=0.0, high=100.0)
+    h: ArrayLike = _param("m", "hinge to centre-of-gravity distance", low=0.0, high=10.0)
+    g: ArrayLike = _param("m/s^2", "gravity in the swing plane (0: horizontal rig)",
+                          low=0.0, high=30.0)
+    Tc: ArrayLike = _param("N m", "Coulomb friction torque on the hub", low=0.0, high=100.0)
+
+    def __check_init__(self):
+        check_laws(self, source="Params")
 
     def replace(self, **changes) -> Params:
-        """A copy with some fields changed: ``p.replace(Ks=1.1, Jl=2e-3)``."""
+        """A copy with some fields changed: ``p.replace(Ks=1.1, Jl=2e-3)``; the physical
+        laws are checked as on construction (:class:`~sysid.ParamsError`)."""
         unknown = sorted(set(changes) - set(PARAM_NAMES))
         if unknown:
-            raise ParamsError(f"unknown parameter {unknown[0]!r} (known: {', '.join(PARAM_NAMES)})")
+            raise ParamsError(f"unknown parameter {unknown[0]!r} (known: {', '.join(PARAM_NAMES)})",
+                              argument=unknown[0])
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, float]:
@@ -81,7 +116,8 @@ class Params(eqx.Module):
             value = np.asarray(getattr(self, name))
             if value.shape != ():
                 raise ParamsError(f"parameter {name!r} is batched (shape {value.shape}); "
-                                  "only a single set can be written as a flat mapping")
+                                  "only a single set can be written as a flat mapping",
+                                  argument=name)
             out[name] = float(value)
         return out
 
@@ -89,54 +125,155 @@ class Params(eqx.Module):
         return "Params(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in PARAM_NAMES) + ")"
 
 
-PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Params))
+_FIELDS: tuple[dataclasses.Field, ...] = dataclasses.fields(Params)
+
+PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in _FIELDS)
 """The field names of :class:`Params`, in order."""
 
-PARAM_UNITS: dict[str, str] = {f.name: f.metadata["unit"] for f in dataclasses.fields(Params)}
+PARAM_UNITS: dict[str, str] = {f.name: f.metadata["unit"] for f in _FIELDS}
 """SI unit of each field, for tables and files."""
 
+PARAM_RANGES: dict[str, tuple[float, float]] = {f.name: f.metadata["range"] for f in _FIELDS}
+"""Physical range ``(low, high)`` of each field, both ends inclusive, in its SI unit: two to
+three orders of magnitude beyond any value of a bench-top SRV02-class rig (both named sets
+and MODEL.md's published values lie well inside). :func:`validate` enforces it; a fitted
+estimate outside it is suspect (:func:`out_of_range`)."""
 
 
+def check_laws(params: Params, *, source: str = "params") -> None:
+    """Raise :class:`~sysid.ParamsError` when a concrete value of ``params`` breaks a
+    physical law (see :class:`Params`); every element of a batched field is checked, and
+    the message names the field, its meaning, the first offending value and the law.
 
-def validate(values: Mapping[str, object], *, source: str = "parameters") -> dict[str, float]:
+    Traced values (inside ``jit``, ``vmap``, ``grad``) and ``None`` leaves (filter specs)
+    are skipped, so this costs no device synchronisation inside a transformation. Runs on
+    every construction; call it on a set rebuilt by ``jax.tree.map``, which bypasses that.
+    """
+    for f in _FIELDS:
+        value = getattr(params, f.name)
+        if value is None or isinstance(value, jax.core.Tracer | jax.ShapeDtypeStruct):
+            continue
+        problem = _law_problem(f, _as_numbers(f, value, source))
+        if problem is not None:
+            raise ParamsError(f"{source}: {problem}", argument=f.name)
+
+
+def _unit_text(unit: str) -> str:
+    return "dimensionless" if unit == "1" else unit
+
+
+def _as_numbers(f: dataclasses.Field, value: object, source: str) -> np.ndarray:
+    """``value`` as a float array, or ParamsError when it is not numeric (bool is not)."""
+    try:
+        array = np.asarray(value)
+    except Exception:  # an arbitrary object: numpy's errors vary
+        array = None
+    if (array is None or array.dtype.kind not in "iuf" or isinstance(value, bool)):
+        raise ParamsError(f"{source}: parameter {f.name!r} must be a number "
+                          f"({f.metadata['meaning']}, {_unit_text(f.metadata['unit'])}), "
+                          f"got {value!r}", argument=f.name)
+    return array.astype(float, copy=False)
+
+
+def _first_bad(values: np.ndarray, bad: np.ndarray) -> tuple[float, str] | None:
+    """The first offending value and, for a batched field, where it is (" at index i")."""
+    if not np.any(bad):
+        return None
+    if values.ndim == 0:
+        return float(values), ""
+    index = tuple(int(i) for i in np.argwhere(bad)[0])
+    shown = index[0] if len(index) == 1 else index
+    return float(values[index]), f" at index {shown} of shape {values.shape}"
+
+
+def _law_problem(f: dataclasses.Field, values: np.ndarray) -> str | None:
+    """What physical law of field ``f`` the float array ``values`` breaks first (None if
+    none): finite, then > 0 / >= 0, then an efficiency's <= 1."""
+    meta = f.metadata
+    context = f"({meta['meaning']}, {_unit_text(meta['unit'])})"
+    with np.errstate(invalid="ignore"):
+        checks = [(~np.isfinite(values), "must be finite")]
+        if meta["efficiency"]:
+            checks.append((~((values > 0) & (values <= 1)), "is an efficiency and must be in "
+                                                             "(0, 1]"))
+        elif meta["positive"]:
+            checks.append((~(values > 0), "must be > 0"))
+        else:
+            checks.append((~(values >= 0), "must be >= 0"))
+    for bad, law in checks:
+        found = _first_bad(values, bad)
+        if found is not None:
+            value, where = found
+            return f"parameter {f.name!r} {law}, got {value!r}{where} {context}"
+    return None
+
+
+def _range_problem(f: dataclasses.Field, value: float) -> str | None:
+    """Why the lawful scalar ``value`` lies outside field ``f``'s physical range (or None)."""
+    low, high = f.metadata["range"]
+    if low <= value <= high:
+        return None
+    unit = _unit_text(f.metadata["unit"])
+    return (f"parameter {f.name!r} must lie in its physical range {low:g} .. {high:g} {unit} "
+            f"for a bench-top rig, got {value!r} ({f.metadata['meaning']}; see "
+            "sysid.params.PARAM_RANGES)")
+
+
+def validate(values: Mapping[str, object], *, source: str = "parameters",
+             ranges: bool = True) -> dict[str, float]:
     """Check a flat mapping of parameter values and return it as floats.
 
-    Rejects unknown and missing keys, non-numbers, non-finite values, and physically
-    impossible values (non-positive inertia, stiffness, gear ratio or resistance; negative
-    damping, motor constants, efficiencies, mass, length or friction; efficiencies above 1).
-    ``source`` names the file or set in the message.
+    Rejects unknown and missing keys, non-numbers (a bool is not one), and values that
+    break a physical law (non-finite; non-positive inertia, stiffness, gear ratio or
+    resistance; negative damping, motor constants, mass, length, gravity or friction;
+    efficiencies outside (0, 1]) and, with ``ranges``, values outside
+    :data:`PARAM_RANGES`. ``source`` names the file or set in the one-line
+    :class:`~sysid.ParamsError`.
     """
     unknown = sorted(set(values) - set(PARAM_NAMES))
     if unknown:
         raise ParamsError(f"{source}: unknown parameter {unknown[0]!r} "
-                          f"(known: {', '.join(PARAM_NAMES)})")
+                          f"(known: {', '.join(PARAM_NAMES)})", argument=unknown[0])
     missing = [k for k in PARAM_NAMES if k not in values]
     if missing:
-        raise ParamsError(f"{source}: missing parameter {missing[0]!r}")
+        raise ParamsError(f"{source}: missing parameter {missing[0]!r}", argument=missing[0])
     out = {}
-    for f in dataclasses.fields(Params):
+    for f in _FIELDS:
         raw = values[f.name]
         if isinstance(raw, bool) or not isinstance(raw, int | float | np.floating | np.integer):
-            raise ParamsError(f"{source}: parameter {f.name!r} must be a number, got {raw!r}")
-        value = float(raw)
-        if not math.isfinite(value):
-            raise ParamsError(f"{source}: parameter {f.name!r} must be finite, got {value}")
-        if f.metadata["positive"] and value <= 0:
-            raise ParamsError(f"{source}: parameter {f.name!r} ({f.metadata['meaning']}) "
-                              f"must be > 0, got {value}")
-        if f.metadata["nonnegative"] and value < 0:
-            raise ParamsError(f"{source}: parameter {f.name!r} ({f.metadata['meaning']}) "
-                              f"must be >= 0, got {value}")
-        if f.name in ("eta_g", "eta_m") and value > 1:
-            raise ParamsError(f"{source}: parameter {f.name!r} is an efficiency and must be "
-                              f"<= 1, got {value}")
+            raise ParamsError(f"{source}: parameter {f.name!r} must be a number, got {raw!r}",
+                              argument=f.name)
+        try:
+            value = float(raw)
+        except OverflowError:  # an int beyond float's range
+            value = math.copysign(math.inf, raw)
+        problem = _law_problem(f, np.asarray(value))
+        if problem is None and ranges:
+            problem = _range_problem(f, value)
+        if problem is not None:
+            raise ParamsError(f"{source}: {problem}", argument=f.name)
         out[f.name] = value
     return out
 
 
-def from_dict(values: Mapping[str, object], *, source: str = "parameters") -> Params:
-    """A validated :class:`Params` from a flat ``{name: float}`` mapping."""
-    return Params(**validate(values, source=source))
+def out_of_range(params: Params) -> dict[str, str]:
+    """The fields of an unbatched ``params`` outside :data:`PARAM_RANGES`, each with why
+    (``{"Ks": "1e-300 N m/rad is below ..."}``); empty when every value is in range. For
+    flagging a fitted estimate as suspect."""
+    out = {}
+    for f, value in zip(_FIELDS, params.to_dict().values(), strict=True):
+        low, high = f.metadata["range"]
+        if not low <= value <= high:
+            side = "below" if value < low else "above" if value > high else "outside"
+            out[f.name] = (f"{value!r} {_unit_text(f.metadata['unit'])} is {side} the "
+                           f"physical range {low:g} .. {high:g} of the {f.metadata['meaning']}")
+    return out
+
+
+def from_dict(values: Mapping[str, object], *, source: str = "parameters",
+              ranges: bool = True) -> Params:
+    """A validated :class:`Params` from a flat ``{name: float}`` mapping (:func:`validate`)."""
+    return Params(**validate(values, source=source, ranges=ranges))
 
 
 # --- joint stiffness from the spring geometry (MODEL.md §4, Quanser config_rotflex.m) -------
@@ -199,34 +336,59 @@ NAMED_SETS: dict[str, Params] = {
 files, springs 2/B/2) and ``thesis_vertical`` (the 2007 thesis's vertical link)."""
 
 
-def load_params(name_or_path: str | os.PathLike) -> Params:
-    """A named set (``"quanser2010"``, ``"thesis_vertical"``) or a flat JSON parameter file."""
+def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Params:
+    """A named set (``"quanser2010"``, ``"thesis_vertical"``) or a flat JSON parameter file.
+
+    A file's values are checked by :func:`validate` (physical laws, and with ``ranges`` the
+    physical ranges too); any problem, including a file that is not UTF-8 JSON or is nested
+    too deeply to parse, raises one :class:`~sysid.ParamsError` naming the file.
+    """
     key = os.fspath(name_or_path)
     if key in NAMED_SETS:
         return NAMED_SETS[key]
     path = Path(key)
     if not path.suffix and not path.exists():
         raise ParamsError(f"unknown parameter set {key!r} (named sets: "
-                          f"{', '.join(NAMED_SETS)}; or give a .json file)")
+                          f"{', '.join(NAMED_SETS)}; or give a .json file)", argument="params")
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except FileNotFoundError:
-        raise ParamsError(f"{key}: parameter file not found") from None
+        raise ParamsError(f"{key}: parameter file not found", argument="params") from None
+    except IsADirectoryError:
+        raise ParamsError(f"{key}: is a folder, not a parameter file", argument="params") from None
     except OSError as err:
-        raise ParamsError(f"{key}: cannot read parameter file ({err.strerror})") from None
+        raise ParamsError(f"{key}: cannot read parameter file ({err.strerror})",
+                          argument="params") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ParamsError(f"{key}: not a UTF-8 text (JSON) file (byte {err.start} cannot be "
+                          "decoded)", argument="params") from None
     try:
         values = json.loads(text)
     except json.JSONDecodeError as err:
         raise ParamsError(f"{key}: not valid JSON (line {err.lineno}, column {err.colno}: "
-                          f"{err.msg})") from None
+                          f"{err.msg})", argument="params") from None
+    except RecursionError:
+        raise ParamsError(f"{key}: not a flat JSON object of parameter values (nested too "
+                          "deeply to parse)", argument="params") from None
+    except ValueError as err:  # e.g. an integer literal past Python's digit limit
+        raise ParamsError(f"{key}: not valid JSON ({err})".replace("\n", " "),
+                          argument="params") from None
     if not isinstance(values, dict):
-        raise ParamsError(f"{key}: expected a JSON object of parameter values")
-    return from_dict(values, source=key)
+        raise ParamsError(f"{key}: expected a JSON object of parameter values, got a JSON "
+                          f"{type(values).__name__}", argument="params")
+    return from_dict(values, source=key, ranges=ranges)
 
 
 def save_params(params: Params, path: str | os.PathLike, *, overwrite: bool = False) -> None:
-    """Write an unbatched set as a flat JSON object of SI floats, atomically."""
-    values = validate(params.to_dict(), source="params")
+    """Write an unbatched set as a flat JSON object of SI floats, atomically.
+
+    Any set that obeys the physical laws is written, also one outside
+    :data:`PARAM_RANGES` (a suspect fit); reading it back then needs
+    ``load_params(path, ranges=False)``.
+    """
+    values = validate(params.to_dict(), source="params", ranges=False)
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")

@@ -44,10 +44,12 @@ import scipy.optimize
 from jax import Array
 from jax.typing import ArrayLike
 
+from .errors import ArgumentError
 from .errors import ShapingError as ShapingError
+from .limits import MAX_STATE_SAMPLES, check_work
 from .model import modes as _model_modes
 from .params import PARAM_NAMES, Params
-from .simulate import Trajectory, simulate
+from .simulate import Trajectory, check_dt, simulate
 
 DEFAULT_VTOL = 0.05
 """Default vibration tolerance (5 %) of :func:`ei`, :func:`ei2`, :func:`insensitivity` and
@@ -95,14 +97,16 @@ class Shaper(eqx.Module):
     def __check_init__(self):
         a, t = self.amplitudes, self.times
         if a.ndim != 1 or t.shape != a.shape or a.shape[0] == 0:
-            raise ValueError(f"a Shaper needs amplitudes and times of the same shape (n,), n ≥ 1; "
-                             f"got {a.shape} and {t.shape}")
+            raise ArgumentError(f"a Shaper needs amplitudes and times of the same shape (n,), "
+                                f"n ≥ 1; got {a.shape} and {t.shape}", argument="amplitudes")
         if not _is_traced(a, t):
             a_np, t_np = np.asarray(a), np.asarray(t)
             if not (np.all(np.isfinite(a_np)) and np.all(np.isfinite(t_np))):
-                raise ValueError("Shaper amplitudes and times must be finite")
+                bad = "amplitudes" if not np.all(np.isfinite(a_np)) else "times"
+                raise ArgumentError("Shaper amplitudes and times must be finite", argument=bad)
             if np.any(np.diff(t_np) < 0):
-                raise ValueError(f"Shaper times must be non-decreasing, got {t_np.tolist()}")
+                raise ArgumentError(f"Shaper times must be non-decreasing, got {t_np.tolist()}",
+                                    argument="times")
 
     @property
     def n_impulses(self) -> int:
@@ -136,7 +140,8 @@ class Shaper(eqx.Module):
         try:
             return cls(values["amplitudes"], values["times"], name=str(values.get("name", "")))
         except KeyError as err:
-            raise ValueError(f"a shaper mapping needs {err.args[0]!r}") from None
+            raise ArgumentError(f"a shaper mapping needs {err.args[0]!r}",
+                                argument="values") from None
 
 
 # --- validation -----------------------------------------------------------------------------
@@ -147,17 +152,19 @@ def _check_mode(wn, zeta, *, name_wn: str = "wn", name_zeta: str = "zeta"):
     wn_a = np.asarray(wn, dtype=float)
     zeta_a = np.asarray(zeta, dtype=float)
     if not np.all(np.isfinite(wn_a)) or np.any(wn_a <= 0):
-        raise ValueError(f"{name_wn} must be a positive natural frequency in rad/s, got {wn!r}")
+        raise ArgumentError(f"{name_wn} must be a positive natural frequency in rad/s, got {wn!r}",
+                            argument=name_wn)
     if not np.all(np.isfinite(zeta_a)) or np.any(zeta_a < 0) or np.any(zeta_a >= 1):
-        raise ValueError(f"{name_zeta} must be a damping ratio in [0, 1) (an underdamped mode), "
-                         f"got {zeta!r}")
+        raise ArgumentError(f"{name_zeta} must be a damping ratio in [0, 1) (an underdamped mode), "
+                            f"got {zeta!r}", argument=name_zeta)
     return wn_a, zeta_a
 
 
 def _check_vtol(vtol) -> float:
     v = float(vtol)
     if not (math.isfinite(v) and 0 < v < 1):
-        raise ValueError(f"vtol must be a vibration fraction in (0, 1) (0.05 is 5 %), got {vtol!r}")
+        raise ArgumentError(f"vtol must be a vibration fraction in (0, 1) (0.05 is 5 %), got "
+                            f"{vtol!r}", argument="vtol")
     return v
 
 
@@ -203,9 +210,11 @@ def residual_vibration(shaper: Shaper, omega: ArrayLike, zeta: ArrayLike = 0.0) 
     if not _is_traced(omega, zeta):
         om, ze = np.asarray(omega, dtype=float), np.asarray(zeta, dtype=float)
         if not np.all(np.isfinite(om)) or np.any(om < 0):
-            raise ValueError(f"omega must be non-negative frequencies in rad/s, got {omega!r}")
+            raise ArgumentError(f"omega must be non-negative frequencies in rad/s, got {omega!r}",
+                                argument="omega")
         if not np.all(np.isfinite(ze)) or np.any(ze < 0) or np.any(ze >= 1):
-            raise ValueError(f"zeta must be damping ratios in [0, 1), got {zeta!r}")
+            raise ArgumentError(f"zeta must be damping ratios in [0, 1), got {zeta!r}",
+                                argument="zeta")
     a = jnp.asarray(shaper.amplitudes)
     t = jnp.asarray(shaper.times)
     c, s = _parts(a, t, jnp.max(t), omega, zeta)
@@ -238,8 +247,8 @@ _dv2_dr = jax.grad(_scaled_v2, argnums=2)
 def _k_td(wn, zeta):
     wn_a, zeta_a = _check_mode(wn, zeta)
     if wn_a.shape or zeta_a.shape:
-        raise ValueError("shaper constructors take one mode: scalar wn and zeta "
-                         "(use convolve for several modes)")
+        raise ArgumentError("shaper constructors take one mode: scalar wn and zeta "
+                            "(use convolve for several modes)", argument="wn")
     wn_f, zeta_f = float(wn_a), float(zeta_a)
     root = math.sqrt(1 - zeta_f**2)
     return math.exp(-zeta_f * math.pi / root), 2 * math.pi / (wn_f * root), zeta_f
@@ -466,7 +475,7 @@ def convolve(*shapers: Shaper, tol: float = 1e-9) -> Shaper:
     jit/grad-compatible with n·m impulses).
     """
     if not shapers:
-        raise ValueError("convolve needs at least one shaper")
+        raise ArgumentError("convolve needs at least one shaper", argument="shapers")
     for s in shapers:
         _check_shaper(s)
     if len(shapers) == 1:
@@ -601,9 +610,12 @@ def sensitivity_curve(shaper: Shaper, wn: float, zeta: float = 0.0, *,
     ``high``), at the damping ``zeta`` of the design mode."""
     shaper = _check_shaper(shaper)
     wn_a, zeta_a = _check_mode(wn, zeta)
+    if ratio is None:
+        check_work(num, what=f"a curve of {num} points", argument="num", unit="points")
     r = np.linspace(low, high, num) if ratio is None else np.asarray(ratio, dtype=float)
     if r.ndim != 1 or np.any(r < 0):
-        raise ValueError("ratio must be a 1-D array of non-negative frequency ratios")
+        raise ArgumentError("ratio must be a 1-D array of non-negative frequency ratios",
+                            argument="ratio")
     return SensitivityCurve(r, _curve(shaper, r * float(wn_a), float(zeta_a)))
 
 
@@ -925,15 +937,16 @@ def _check_band(band, *, allow_zero: bool = False) -> float:
     ok = (0 <= b < 1) if allow_zero else (0 < b < 1)
     if not (math.isfinite(b) and ok):
         expected = "[0, 1)" if allow_zero else "(0, 1)"
-        raise ValueError(f"band must be a half-width fraction of ωn in {expected} "
-                         f"(0.2 is ±20 %), got {band!r}")
+        raise ArgumentError(f"band must be a half-width fraction of ωn in {expected} "
+                            f"(0.2 is ±20 %), got {band!r}", argument="band")
     return b
 
 
 def _check_duration(value, name: str = "max_duration") -> float:
     d = float(value)
     if not (math.isfinite(d) and d > 0):
-        raise ValueError(f"{name} must be a positive duration in seconds, got {value!r}")
+        raise ArgumentError(f"{name} must be a positive duration in seconds, got {value!r}",
+                            argument=name)
     return d
 
 
@@ -943,8 +956,8 @@ def _check_counts(n_impulses) -> list[int] | None:
     counts = [n_impulses] if isinstance(n_impulses, int | np.integer) else list(n_impulses)
     if not counts or any(not isinstance(c, int | np.integer) or c < 2 or c > 64
                          for c in counts):
-        raise ValueError(f"n_impulses must be an integer (or integers) in [2, 64], "
-                         f"got {n_impulses!r}")
+        raise ArgumentError(f"n_impulses must be an integer (or integers) in [2, 64], "
+                            f"got {n_impulses!r}", argument="n_impulses")
     return sorted({int(c) for c in counts})
 
 
@@ -953,7 +966,7 @@ def _modes_from(wn, zeta) -> tuple[np.ndarray, np.ndarray]:
     wn_a, zeta_a = np.broadcast_arrays(wn_a, zeta_a)
     wn_a, zeta_a = wn_a.ravel(), zeta_a.ravel()
     if wn_a.size == 0:
-        raise ValueError("at least one mode is needed")
+        raise ArgumentError("at least one mode is needed", argument="wn")
     return wn_a, zeta_a
 
 
@@ -1034,10 +1047,11 @@ class _Options(NamedTuple):
 def _options(negative, amplitude_bound, n_impulses, starts, seed, initial, dt) -> _Options:
     bound = float(amplitude_bound)
     if not (math.isfinite(bound) and bound >= 1):
-        raise ValueError(f"amplitude_bound must be >= 1, got {amplitude_bound!r}")
+        raise ArgumentError(f"amplitude_bound must be >= 1, got {amplitude_bound!r}",
+                            argument="amplitude_bound")
     starts_i = int(starts)
     if starts_i < 1:
-        raise ValueError(f"starts must be >= 1, got {starts!r}")
+        raise ArgumentError(f"starts must be >= 1, got {starts!r}", argument="starts")
     if initial is None:
         initial_list = []
     elif isinstance(initial, Shaper):
@@ -1069,7 +1083,8 @@ def _minimax_design(bands: _Bands, wn: np.ndarray, zeta: np.ndarray, duration: f
     started = time.perf_counter()
     periods = 2 * np.pi / (wn * np.sqrt(1 - zeta**2))
     if opts.dt is not None and opts.dt > duration:
-        raise ValueError(f"dt = {opts.dt} s is longer than max_duration = {duration} s")
+        raise ArgumentError(f"dt = {opts.dt} s is longer than max_duration = {duration} s",
+                            argument="dt")
     if opts.counts is None:
         n_fast = int(math.floor(2 * duration / periods.min() + 1e-9)) + 1
         if opts.lower < 0:  # negative impulses: UM-like trains need more impulses per period
@@ -1148,8 +1163,8 @@ def arm_mode(params: Params, *, gravity: bool = True) -> tuple[np.ndarray, np.nd
     wn = 2 * np.pi * np.asarray(m.oscillatory_hz, dtype=float)
     zeta = np.asarray(m.damping_ratio, dtype=float)
     if np.any(~np.isfinite(wn)) or np.any(~np.isfinite(zeta)):
-        raise ValueError("the linear model has no oscillatory pole pair for some parameter "
-                         "sets (overdamped arm)")
+        raise ArgumentError("the linear model has no oscillatory pole pair for some parameter "
+                            "sets (overdamped arm)", argument="params")
     return wn, zeta
 
 
@@ -1164,17 +1179,20 @@ def draw_params(params: Params, free: Sequence[str], covariance: ArrayLike, n: i
     free = tuple(free)
     unknown = [f for f in free if f not in PARAM_NAMES]
     if unknown:
-        raise ValueError(f"unknown parameter {unknown[0]!r} in free")
+        raise ArgumentError(f"unknown parameter {unknown[0]!r} in free", argument="free")
     cov = np.asarray(covariance, dtype=float)
     k = len(free)
     if cov.ndim != 2 or cov.shape[0] < k or cov.shape[1] < k:
-        raise ValueError(f"covariance must be at least {k}×{k} for free={free}, got {cov.shape}")
+        raise ArgumentError(f"covariance must be at least {k}×{k} for free={free}, got {cov.shape}",
+                            argument="covariance")
     if int(n) < 1:
-        raise ValueError(f"n must be >= 1, got {n!r}")
+        raise ArgumentError(f"n must be >= 1, got {n!r}", argument="n")
+    check_work(int(n) * max(k, 1), what=f"{int(n)} draws of {k} parameters", argument="n",
+               unit="values")
     block = 0.5 * (cov[:k, :k] + cov[:k, :k].T)
     w, v = np.linalg.eigh(block)
     if np.any(w < -1e-9 * max(1.0, float(np.max(np.abs(w))))):
-        raise ValueError("covariance is not positive semi-definite")
+        raise ArgumentError("covariance is not positive semi-definite", argument="covariance")
     root = v * np.sqrt(np.clip(w, 0, None))
     z = np.random.default_rng(seed).standard_normal((int(n), k)) @ root.T
     changes = {name: float(getattr(params, name)) * np.exp(z[:, i]) for i, name in
@@ -1196,11 +1214,13 @@ def robust(modes: Params | ArrayLike, zeta: ArrayLike | None = None, *, max_dura
     """
     if isinstance(modes, Params):
         if zeta is not None:
-            raise ValueError("zeta is taken from the parameter samples; do not pass it")
+            raise ArgumentError("zeta is taken from the parameter samples; do not pass it",
+                                argument="zeta")
         wn_a, zeta_a = arm_mode(modes)
     else:
         if zeta is None:
-            raise ValueError("robust needs zeta with natural frequencies (or pass Params)")
+            raise ArgumentError("robust needs zeta with natural frequencies (or pass Params)",
+                                argument="zeta")
         wn_a, zeta_a = np.asarray(modes, dtype=float), np.asarray(zeta, dtype=float)
     wn_a, zeta_a = _modes_from(wn_a, zeta_a)
     b = _check_band(band, allow_zero=True)
@@ -1256,9 +1276,10 @@ def shortest(wn: ArrayLike, zeta: ArrayLike = 0.0, *, band: float,
             break
     if best is None:
         reach = _minimax_design(bands, wn_a, zeta_a, cap, opts, "")
-        raise ValueError(f"no shaper of duration ≤ {cap:.6g} s keeps V ≤ {v:g} over ±{b:g} "
-                         f"of the given modes (the best within it reaches "
-                         f"{100 * reach.max_vibration:.4g} %): raise max_duration")
+        raise ArgumentError(f"no shaper of duration ≤ {cap:.6g} s keeps V ≤ {v:g} over ±{b:g} "
+                            f"of the given modes (the best within it reaches "
+                            f"{100 * reach.max_vibration:.4g} %): raise max_duration",
+                            argument="max_duration")
     if opts.dt is not None:
         last = int(math.ceil(best.t[-1] / opts.dt - 1e-9))
         for _ in range(64):
@@ -1285,7 +1306,7 @@ def shortest(wn: ArrayLike, zeta: ArrayLike = 0.0, *, band: float,
 
 
 def shape_command(shaper: Shaper, command: ArrayLike, *, dt: float,
-                  length: int | None = None) -> Array:
+                  length: int | None = None, max_samples: float = MAX_STATE_SAMPLES) -> Array:
     """The command (..., N) sampled at ``dt`` [s] convolved with the shaper's impulses.
 
     Sample k is t_k = k·dt. Before t = 0 the command is 0 (at rest); after its last sample it
@@ -1296,13 +1317,15 @@ def shape_command(shaper: Shaper, command: ArrayLike, *, dt: float,
     delay otherwise. The result has ``length`` samples, by default N + ⌈duration/dt⌉ so that
     the whole shaped command is included (which needs concrete impulse times; pass
     ``length`` under ``jit``). Differentiable in the amplitudes, the times and the command.
+    More than ``max_samples`` output samples (batch × length) are refused before anything is
+    allocated (:class:`~sysid.WorkLimitError`).
     """
     shaper = _check_shaper(shaper)
-    if isinstance(dt, int | float | np.floating) and not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    check_dt(dt)
     u = jnp.asarray(command)
     if u.ndim == 0 or u.shape[-1] == 0:
-        raise ValueError("command must have a time axis: shape (..., N), N ≥ 1")
+        raise ArgumentError("command must have a time axis: shape (..., N), N ≥ 1",
+                            argument="command")
     if not jnp.issubdtype(u.dtype, jnp.floating):
         u = u.astype(jnp.result_type(float))
     a = jnp.asarray(shaper.amplitudes, u.dtype)
@@ -1310,15 +1333,22 @@ def shape_command(shaper: Shaper, command: ArrayLike, *, dt: float,
     n = u.shape[-1]
     if length is None:
         if _is_traced(shaper.times):
-            raise ValueError("pass length= when the shaper's times are traced")
+            raise ArgumentError("pass length= when the shaper's times are traced",
+                                argument="length")
         times = np.asarray(shaper.times, dtype=float)
         if np.any(times < 0):
-            raise ValueError("shaper times must be >= 0 to shape a command")
+            raise ArgumentError("shaper times must be >= 0 to shape a command", argument="shaper")
         delay = float(np.max(times)) / dt
+        check_work((n + delay) * (math.prod(u.shape[:-1]) + a.shape[0]),
+                   what=f"a command shaped by impulses up to {float(np.max(times)):g} s at dt = "
+                   f"{float(dt):g} s", argument="dt", limit=max_samples, unit="samples")
         length = n + int(math.ceil(delay - 1e-9))
     length = int(length)
     if length < 1:
-        raise ValueError(f"length must be >= 1, got {length}")
+        raise ArgumentError(f"length must be >= 1, got {length}", argument="length")
+    check_work(length * (math.prod(u.shape[:-1]) + a.shape[0]),
+               what=f"a shaped command of {length} samples", argument="length",
+               limit=max_samples, unit="samples")
     pos = t / dt
     rounded = jnp.round(pos)
     pos = jnp.where(jnp.abs(pos - rounded) < 1e-9, rounded, pos)
@@ -1377,21 +1407,24 @@ def _arm_eigen(params: Params):
     lin = linear_model(params, gravity=True)
     a = np.asarray(lin.A, dtype=float)
     if a.shape != (4, 4):
-        raise ValueError("residual_arm_vibration takes one (unbatched) parameter set")
+        raise ArgumentError("residual_arm_vibration takes one (unbatched) parameter set",
+                            argument="params")
     lam, vecs = np.linalg.eig(a)
     with np.errstate(divide="ignore", invalid="ignore"):
         zeta = np.where(lam.imag > 1e-9 * np.maximum(np.abs(lam), 1.0),
                         -lam.real / np.abs(lam), np.inf)
     k = int(np.argmin(zeta))
     if not np.isfinite(zeta[k]):
-        raise ValueError("the linear model has no oscillatory pole pair (overdamped arm)")
+        raise ArgumentError("the linear model has no oscillatory pole pair (overdamped arm)",
+                            argument="params")
     left = np.linalg.inv(vecs)
     return lam[k], vecs[:, k], left[k], np.asarray(lin.B, dtype=float)[:, 0]
 
 
 def residual_arm_vibration(params: Params, shaper: Shaper, command: ArrayLike, *, dt: float,
                            method: str = "zoh", tail: float = 1.0,
-                           x0: ArrayLike | None = None) -> ArmVibration:
+                           x0: ArrayLike | None = None,
+                           max_samples: float = MAX_STATE_SAMPLES) -> ArmVibration:
     """Simulate a voltage ``command`` (N,) [V] shaped and unshaped and measure what α does.
 
     The shaped command is :func:`shape_command`; both records are extended by holding their
@@ -1399,19 +1432,24 @@ def residual_arm_vibration(params: Params, shaper: Shaper, command: ArrayLike, *
     plus ``tail`` [s]. Both are simulated together with :func:`sysid.simulate` (``method``
     ``"zoh"``: the linear plant; ``"ode"``: the nonlinear one), and the residual α vibration
     is measured over the window after the shaped command has ended (see
-    :class:`ArmVibration`).
+    :class:`ArmVibration`). More than ``max_samples`` state samples are refused before
+    anything is simulated (:class:`~sysid.WorkLimitError`, argument ``"tail/dt"``).
     """
     shaper = _check_shaper(shaper)
     u = np.asarray(command, dtype=float)
     if u.ndim != 1 or u.size < 1:
-        raise ValueError(f"command must have shape (N,), got {u.shape}")
+        raise ArgumentError(f"command must have shape (N,), got {u.shape}", argument="command")
     tail = _check_duration(tail, "tail")
     if not (isinstance(dt, int | float | np.floating) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        raise ArgumentError(f"dt must be a positive number of seconds, got {dt!r}", argument="dt")
     lam, v, w, b = _arm_eigen(params)
     changes = np.nonzero(np.diff(u) != 0)[0]
     last_change = int(changes[-1]) + 1 if changes.size else 0
-    delay = int(math.ceil(float(np.max(np.asarray(shaper.times, dtype=float))) / dt - 1e-9))
+    shaper_end = float(np.max(np.asarray(shaper.times, dtype=float)))
+    check_work(2 * 4 * (u.size + (shaper_end + tail) / dt), what=f"two records of the "
+               f"command plus {shaper_end + tail:g} s at dt = {dt:g} s", argument="tail/dt",
+               limit=max_samples)
+    delay = int(math.ceil(shaper_end / dt - 1e-9))
     start = last_change + delay + 1
     total = max(start + int(math.ceil(tail / dt)), u.size + delay)
     total = -(-total // 256) * 256  # a few lengths only, so the simulator compiles rarely

@@ -2,7 +2,9 @@
 
 Every generator returns an array of shape ``(n,)`` [V] sampled at ``dt`` [s]; following the
 sampling convention of MODEL.md §1, element ``k`` is the voltage held on [k·dt, (k+1)·dt).
-Options are keyword-only; ``saturation`` [V], when given, clips the record to ±saturation.
+Options are keyword-only; ``saturation`` [V], when given, clips the record to ±saturation;
+a record longer than ``max_samples`` samples is refused before it is allocated
+(:class:`~sysid.WorkLimitError`, argument ``"n"``).
 :func:`from_spec` turns the command line's ``--input`` strings into records.
 """
 
@@ -13,6 +15,7 @@ import math
 import numpy as np
 
 from .errors import SignalError as SignalError
+from .limits import MAX_STATE_SAMPLES, check_work
 
 __all__ = [
     "PRBS_TAPS",
@@ -55,11 +58,15 @@ SPEC_FORMS: dict[str, str] = {
 # --- shared checks --------------------------------------------------------------------------
 
 
-def _check_record(n: int, dt: float) -> None:
+def _check_record(n: int, dt: float, max_samples: float = MAX_STATE_SAMPLES) -> None:
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-        raise SignalError(f"n must be an integer number of samples >= 1, got {n!r}")
+        raise SignalError(f"n must be an integer number of samples >= 1, got {n!r}",
+                          argument="n")
     if not _is_real(dt) or not math.isfinite(dt) or dt <= 0:
-        raise SignalError(f"dt must be a positive, finite number of seconds, got {dt!r}")
+        raise SignalError(f"dt must be a positive, finite number of seconds, got {dt!r}",
+                          argument="dt")
+    check_work(int(n), what=f"an input record of {int(n)} samples", argument="n",
+               limit=max_samples, unit="samples")
 
 
 def _is_real(value: object) -> bool:
@@ -68,7 +75,8 @@ def _is_real(value: object) -> bool:
 
 def _check_finite(name: str, value: object, unit: str) -> float:
     if not _is_real(value) or not math.isfinite(value):
-        raise SignalError(f"{name} must be a finite number ({unit}), got {value!r}")
+        raise SignalError(f"{name} must be a finite number ({unit}), got {value!r}",
+                          argument=name)
     return float(value)
 
 
@@ -77,10 +85,10 @@ def _check_frequency(name: str, value: object, dt: float) -> float:
     f = _check_finite(name, value, "Hz")
     nyquist = 0.5 / dt
     if f <= 0:
-        raise SignalError(f"{name} must be > 0 Hz, got {f:g}")
+        raise SignalError(f"{name} must be > 0 Hz, got {f:g}", argument=name)
     if f > nyquist:
         raise SignalError(f"{name} = {f:g} Hz is above the Nyquist frequency {nyquist:g} Hz "
-                          f"of dt = {dt:g} s")
+                          f"of dt = {dt:g} s", argument=name)
     return f
 
 
@@ -88,7 +96,7 @@ def _check_band(f0: object, f1: object, dt: float) -> tuple[float, float]:
     f0 = _check_frequency("f0", f0, dt)
     f1 = _check_frequency("f1", f1, dt)
     if f1 <= f0:
-        raise SignalError(f"f1 ({f1:g} Hz) must be above f0 ({f0:g} Hz)")
+        raise SignalError(f"f1 ({f1:g} Hz) must be above f0 ({f0:g} Hz)", argument="f1")
     return f0, f1
 
 
@@ -97,7 +105,7 @@ def _saturate(u: np.ndarray, saturation: float | None) -> np.ndarray:
         return u
     limit = _check_finite("saturation", saturation, "V")
     if limit <= 0:
-        raise SignalError(f"saturation must be > 0 V, got {limit:g}")
+        raise SignalError(f"saturation must be > 0 V, got {limit:g}", argument="saturation")
     return np.clip(u, -limit, limit)
 
 
@@ -110,12 +118,13 @@ def _edges_passed(position: np.ndarray) -> np.ndarray:
 
 
 def step(n: int, dt: float, *, amplitude: float = 1.0, delay: float = 0.0,
-         saturation: float | None = None) -> np.ndarray:
+         saturation: float | None = None,
+         max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """Step of ``amplitude`` [V] at ``delay`` [s] (0 V before); shape ``(n,)``.
 
     Sample k is ``amplitude`` when t_k = k·dt >= delay.
     """
-    _check_record(n, dt)
+    _check_record(n, dt, max_samples)
     amplitude = _check_finite("amplitude", amplitude, "V")
     delay = _check_finite("delay", delay, "s")
     if delay < 0:
@@ -126,13 +135,14 @@ def step(n: int, dt: float, *, amplitude: float = 1.0, delay: float = 0.0,
 
 
 def square(n: int, dt: float, *, amplitude: float = 1.0, frequency: float = 1.0,
-           saturation: float | None = None) -> np.ndarray:
+           saturation: float | None = None,
+           max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """Square wave of ±``amplitude`` [V] at ``frequency`` [Hz]; shape ``(n,)``.
 
     +amplitude on the first half period [0, 1/(2f)), then −amplitude, and so on. Each sample's
     level is computed from its own time k·dt (no accumulated drift).
     """
-    _check_record(n, dt)
+    _check_record(n, dt, max_samples)
     amplitude = _check_finite("amplitude", amplitude, "V")
     frequency = _check_frequency("frequency", frequency, dt)
     half_periods = _edges_passed(2.0 * frequency * dt * np.arange(n))
@@ -141,12 +151,13 @@ def square(n: int, dt: float, *, amplitude: float = 1.0, frequency: float = 1.0,
 
 
 def chirp(n: int, dt: float, *, amplitude: float = 1.0, f0: float = 0.1, f1: float = 10.0,
-          saturation: float | None = None) -> np.ndarray:
+          saturation: float | None = None,
+          max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """Linear sweep A·sin(2π(f0·t + (f1 − f0)·t²/(2T))) over the record, T = n·dt; shape ``(n,)``.
 
     The instantaneous frequency rises from ``f0`` [Hz] at t = 0 to ``f1`` [Hz] at t = T.
     """
-    _check_record(n, dt)
+    _check_record(n, dt, max_samples)
     amplitude = _check_finite("amplitude", amplitude, "V")
     f0, f1 = _check_band(f0, f1, dt)
     duration = n * dt
@@ -173,7 +184,8 @@ def _lfsr_bits(order: int, register: int, count: int) -> np.ndarray:
 
 
 def prbs(n: int, dt: float, *, amplitude: float = 1.0, seed: int = 0, bit_time: float = 0.02,
-         order: int = 11, saturation: float | None = None) -> np.ndarray:
+         order: int = 11, saturation: float | None = None,
+         max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """Maximum-length pseudo-random binary sequence of ±``amplitude`` [V]; shape ``(n,)``.
 
     An ``order``-bit linear feedback shift register (primitive polynomial of
@@ -181,7 +193,7 @@ def prbs(n: int, dt: float, *, amplitude: float = 1.0, seed: int = 0, bit_time: 
     ``seed mod (2^order − 1) + 1``; a 1 bit is +amplitude, a 0 bit −amplitude, each held for
     round(bit_time/dt) samples. Different seeds give cyclic shifts of the same sequence.
     """
-    _check_record(n, dt)
+    _check_record(n, dt, max_samples)
     amplitude = _check_finite("amplitude", amplitude, "V")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise SignalError(f"seed must be an integer >= 0, got {seed!r}")
@@ -201,14 +213,15 @@ def prbs(n: int, dt: float, *, amplitude: float = 1.0, seed: int = 0, bit_time: 
 
 
 def multisine(n: int, dt: float, *, amplitude: float = 1.0, f0: float = 0.1, f1: float = 10.0,
-              seed: int = 0, saturation: float | None = None) -> np.ndarray:
+              seed: int = 0, saturation: float | None = None,
+              max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """Sum of equal sines at every FFT-grid frequency j/(n·dt) in [f0, f1] [Hz]; shape ``(n,)``.
 
     Phases are uniform on [0, 2π) from ``np.random.default_rng(seed)``; the sum is scaled so
     that max |u| = |amplitude| [V]. Being periodic in the record, its spectrum has no leakage
     outside the band. Raises :class:`SignalError` if no grid frequency lies in [f0, f1].
     """
-    _check_record(n, dt)
+    _check_record(n, dt, max_samples)
     amplitude = _check_finite("amplitude", amplitude, "V")
     f0, f1 = _check_band(f0, f1, dt)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -258,7 +271,8 @@ def _parse_seed(field: str) -> int:
     return value
 
 
-def _from_fields(kind: str, fields: list[str], n: int, dt: float) -> np.ndarray:
+def _from_fields(kind: str, fields: list[str], n: int, dt: float,
+                 max_samples: float) -> np.ndarray:
     form = SPEC_FORMS[kind]
     required = form.split("[")[0].count(":")
     optional = form.count("[")
@@ -268,32 +282,37 @@ def _from_fields(kind: str, fields: list[str], n: int, dt: float) -> np.ndarray:
         raise SignalError(f"{kind} takes {want} field{plural} after the kind, got {len(fields)}")
     amplitude = _parse_float(fields[0], "amplitude")
     if kind == "step":
-        return step(n, dt, amplitude=amplitude)
+        return step(n, dt, amplitude=amplitude, max_samples=max_samples)
     if kind == "square":
         frequency = _parse_float(fields[1], "frequency")
-        return square(n, dt, amplitude=amplitude, frequency=frequency)
+        return square(n, dt, amplitude=amplitude, frequency=frequency,
+                      max_samples=max_samples)
     if kind == "prbs":
         seed = _parse_seed(fields[1]) if len(fields) > 1 else 0
         # The spec has no bit-time field: 20 ms bits, or one sample where dt is longer.
-        return prbs(n, dt, amplitude=amplitude, seed=seed, bit_time=max(0.02, dt))
+        return prbs(n, dt, amplitude=amplitude, seed=seed, bit_time=max(0.02, dt),
+                    max_samples=max_samples)
     f0 = _parse_float(fields[1], "f0")
     f1 = _parse_float(fields[2], "f1")
     if kind == "chirp":
-        return chirp(n, dt, amplitude=amplitude, f0=f0, f1=f1)
+        return chirp(n, dt, amplitude=amplitude, f0=f0, f1=f1, max_samples=max_samples)
     seed = _parse_seed(fields[3]) if len(fields) > 3 else 0
-    return multisine(n, dt, amplitude=amplitude, f0=f0, f1=f1, seed=seed)
+    return multisine(n, dt, amplitude=amplitude, f0=f0, f1=f1, seed=seed,
+                     max_samples=max_samples)
 
 
-def from_spec(spec: str, n: int, dt: float) -> np.ndarray:
+def from_spec(spec: str, n: int, dt: float, *,
+              max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """The record, shape ``(n,)`` [V] at ``dt`` [s], described by a command-line spec string.
 
     Forms (A in V, frequencies in Hz, SEED an integer >= 0, default 0): ``step:A``,
     ``square:A:FREQ_HZ``, ``chirp:A:F0_HZ:F1_HZ``, ``prbs:A[:SEED]`` (order 11, 20 ms bits, or
     one sample per bit where dt is longer) and ``multisine:A:F0_HZ:F1_HZ[:SEED]``. Raises
-    :class:`SignalError` naming the spec, the problem and the expected form.
+    :class:`SignalError` naming the spec, the problem and the expected form, and
+    :class:`~sysid.WorkLimitError` for more than ``max_samples`` samples.
     """
     if not isinstance(spec, str):
-        raise SignalError(f"input spec must be a string, got {spec!r}")
+        raise SignalError(f"input spec must be a string, got {spec!r}", argument="spec")
     kind, *fields = spec.split(":")
     if kind not in SPEC_FORMS:
         if kind == "file":
@@ -301,8 +320,10 @@ def from_spec(spec: str, n: int, dt: float) -> np.ndarray:
         else:
             problem = f"unknown signal kind {kind!r}"
         raise SignalError(f"input spec {spec!r}: {problem} "
-                          f"(expected one of {', '.join(SPEC_FORMS.values())})")
+                          f"(expected one of {', '.join(SPEC_FORMS.values())})",
+                          argument="spec")
     try:
-        return _from_fields(kind, fields, n, dt)
+        return _from_fields(kind, fields, n, dt, max_samples)
     except SignalError as err:
-        raise SignalError(f"input spec {spec!r}: {err} (expected {SPEC_FORMS[kind]})") from None
+        raise SignalError(f"input spec {spec!r}: {err} (expected {SPEC_FORMS[kind]})",
+                          argument=err.argument or "spec") from None

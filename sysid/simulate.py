@@ -30,6 +30,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
 from .params import Params
@@ -296,6 +297,30 @@ def _failure_message(status: int, max_steps: int) -> str:
             "stiffness and resistance), the input and dt")
 
 
+def check_dt(dt: ArrayLike, *, argument: str = "dt") -> None:
+    """Raise :class:`~sysid.ArgumentError` unless a concrete sample time ``dt`` [s] (a number
+    or an array of any shape) is real, finite and > 0 everywhere; a traced ``dt`` (inside
+    ``jit``) passes unchecked."""
+    if isinstance(dt, jax.core.Tracer):
+        return
+    try:
+        value = np.asarray(dt)
+    except Exception:  # an arbitrary object: numpy's errors vary
+        value = None
+    if value is None or value.dtype.kind not in "iuf" or value.size == 0:
+        raise ArgumentError(f"{argument} must be a positive number of seconds, got {dt!r}",
+                            argument=argument)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.isfinite(value) & (value > 0))
+    if np.any(bad):
+        first = float(value[np.unravel_index(int(np.argmax(bad)), value.shape)]) if value.ndim \
+            else float(value)
+        raise ArgumentError(f"{argument} must be a positive, finite number of seconds, got "
+                            f"{first!r}" + ("" if value.ndim == 0 else
+                                            f" in an array of shape {value.shape}"),
+                            argument=argument)
+
+
 def simulate(
     params: Params,
     u: ArrayLike,
@@ -323,14 +348,17 @@ def simulate(
     (inside a caller's ``jit``, an ``equinox`` runtime error with the same text).
     """
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        raise ArgumentError(f"method must be one of {METHODS}, got {method!r}", argument="method")
     if autodiff not in ("reverse", "forward"):
-        raise ValueError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}")
-    if isinstance(dt, int | float | np.floating) and not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        raise ArgumentError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}",
+                            argument="autodiff")
+    check_dt(dt)
     u = jnp.asarray(u)
     if u.ndim == 0:
-        raise ValueError("u must have a time axis: shape (..., N)")
+        raise ArgumentError("u must have a time axis: shape (..., N)", argument="u")
+    if u.shape[-1] == 0:
+        raise ArgumentError(f"u must hold at least one time sample: shape (..., N) with "
+                            f"N >= 1, got shape {u.shape}", argument="u")
     if not jnp.issubdtype(u.dtype, jnp.floating):
         u = u.astype(jnp.result_type(float))
     if x0 is None:
@@ -338,7 +366,7 @@ def simulate(
     elif not isinstance(x0, jax.Array):
         x0 = np.asarray(x0, u.dtype)
     if x0.shape[-1:] != (4,):
-        raise ValueError(f"x0 must have shape (..., 4), got {x0.shape}")
+        raise ArgumentError(f"x0 must have shape (..., 4), got {x0.shape}", argument="x0")
     t, x, status = simulate_with_status(params, u, x0=x0, dt=dt, method=method, rtol=rtol,
                                         atol=atol, max_steps=max_steps,
                                         coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)

@@ -3,6 +3,7 @@
 
 from types import SimpleNamespace
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -89,7 +90,7 @@ def test_bad_starts_and_arguments():
     with pytest.raises(ValueError, match="'Bl' must start positive"):
         fit(record, Q, free=("Bl",))
     with pytest.raises(FitError, match="cannot be simulated"):
-        fit(record, Q.replace(Ks=-5e3, Jh=1e-6), free=("Jl",))
+        fit(record, eqx.tree_at(lambda p: (p.Ks, p.Jh), Q, (-5e3, 1e-6)), free=("Jl",))
 
 
 def test_fit_of_the_shipped_prbs_log_recovers_its_sidecar_truth():

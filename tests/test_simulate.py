@@ -7,6 +7,7 @@ import sys
 import textwrap
 
 import control
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -294,7 +295,11 @@ def test_sharded_batch_equals_single_device(tmp_path):
 # --- failures surface -------------------------------------------------------------------------
 
 def test_unstable_parameters_raise_instead_of_returning_nan():
-    unstable = V.replace(Ks=-50.0, g=0.0)  # a negative spring: exponential blow-up
+    with pytest.raises(sysid.ParamsError, match="'Ks'"):  # a physical law (audit P03)
+        V.replace(Ks=-50.0, g=0.0)
+    # a negative spring (exponential blow-up) set without construction, as tree_at and
+    # jax.tree.map do: the simulator still raises rather than return NaN
+    unstable = eqx.tree_at(lambda p: p.Ks, V.replace(g=0.0), -50.0)
     with pytest.raises(sysid.SimulationError, match="non-finite states"):
         sysid.simulate(unstable, np.zeros(20000), dt=DT, x0=[0, 0.1, 0, 0])
     with pytest.raises(sysid.SimulationError, match="non-finite states|solver failed"):
