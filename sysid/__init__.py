@@ -8,6 +8,9 @@ does this itself).
 from . import analysis as analysis
 from . import control as control
 from . import data as data
+from . import fit_checks as fit_checks
+from . import limits as limits
+from . import outputs as outputs
 from . import shaping as shaping
 from . import signals as signals
 from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse
@@ -71,9 +74,12 @@ from .model import static_equilibrium as static_equilibrium
 from .model import vector_field as vector_field
 from .params import NAMED_SETS as NAMED_SETS
 from .params import PARAM_NAMES as PARAM_NAMES
+from .params import PARAM_RANGES as PARAM_RANGES
 from .params import PARAM_UNITS as PARAM_UNITS
 from .params import Params as Params
+from .params import check_laws as check_laws
 from .params import load_params as load_params
+from .params import out_of_range as out_of_range
 from .params import save_params as save_params
 from .params import spring_stiffness as spring_stiffness
 from .shaping import Shaper as Shaper

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, control, data, identify, shaping
-from ._files import write_folder
 from .params import load_params
 
 START_FACTORS = {"Ks": 0.7, "Jl": 1.5, "Km": 1.3, "Kt": 0.8}
@@ -255,12 +254,3 @@ def _report(r: dict) -> str:
     lines += ["", "![closed loop](closed_loop.png)", "",
               f"Total {r['seconds']:.0f} s ({r['tune_seconds']:.0f} s of it tuning).", ""]
     return "\n".join(lines)
-
-
-def run_into(out: Path, *, force: bool, progress: Callable[[str], None] = print) -> dict:
-    """:func:`run` into a fresh staging folder beside ``out``, then swap it in (an existing
-    ``out`` is replaced only with ``force``; nothing is half-written)."""
-    out = Path(out)
-    if out.exists() and not force:
-        raise FileExistsError(f"{out} exists (pass --force to replace it)")
-    return write_folder(out, lambda staging: run(staging, progress=progress, label=str(out)))

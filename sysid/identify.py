@@ -32,10 +32,16 @@ import numpy as np
 import optax
 
 from .errors import FitError as FitError
+from .errors import ParamsError
+from .fit_checks import SUSPECT_FIT_PERCENT, check_records, suspect_reasons
+from .limits import MAX_STATE_SAMPLES
 from .metrics import WhitenessTest, fit_percent, whiteness
 from .model import COULOMB_SMOOTHING
 from .params import PARAM_NAMES, Params
 from .simulate import simulate, simulate_with_status
+
+EFFICIENCIES = ("eta_g", "eta_m")
+"""Free efficiencies are bounded above by 1 unless a tighter bound is given."""
 
 DEFAULT_FREE = ("Ks", "Jl", "Km", "Kt")
 """Free by default. With Jh, Beq, Kg, Rm and the efficiencies fixed, voltage → (θ, α) data
@@ -43,6 +49,7 @@ determine Ks/Jh, Ks (1/Jh + 1/Jl), bV/Jh ∝ Kt and Beff/Jh = (Beq + bV Km Kg)/J
 are then separately identifiable (MODEL.md §7)."""
 
 Z95 = 1.959963984540054
+
 
 
 class FitProgress(NamedTuple):
@@ -83,6 +90,14 @@ class FitResult(NamedTuple):
     ``fit_percent`` and ``whiteness`` (per channel, of the free-run residual) score, even
     when the fit used segments. ``covariance`` and ``correlation`` cover the free parameters
     in log, then the estimated states.
+
+    ``verdict`` is ``"ok"`` or ``"suspect"``; ``suspect_reasons`` says why: a channel's FIT
+    below ``min_fit_percent`` on some record, a free parameter outside its documented
+    physical range (:data:`~sysid.params.PARAM_RANGES`), one that moved more than
+    :data:`~sysid.fit_checks.SUSPECT_FACTOR` times from its start, or a record spanning
+    fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of the fitted arm mode. A
+    suspect fit "converged" to something the data do not support; do not use its parameters
+    without looking.
     """
 
     params: Params
@@ -101,6 +116,8 @@ class FitResult(NamedTuple):
     converged: bool
     segments: list[int]
     identifiability: Identifiability
+    verdict: str = "ok"
+    suspect_reasons: tuple[str, ...] = ()
 
 
 class _Segmented(NamedTuple):
@@ -185,10 +202,12 @@ def _coordinates(free, init, bounds) -> list[_Coordinate]:
             raise ValueError(f"free parameter {name!r} must start positive")
         low, high = bounds.get(name, (None, None))
         low = 0.0 if low is None else float(low)
-        high = math.inf if high is None else float(high)
+        # an efficiency cannot pass 1 (the physical law Params enforces)
+        ceiling = 1.0 if name in EFFICIENCIES else math.inf
+        high = ceiling if high is None else min(float(high), ceiling)
         if not (0 <= low < high) or math.isnan(high):
             raise ValueError(f"bounds: {name!r} needs 0 <= lower < upper, got ({low}, {high})")
-        if not low < value < high:
+        if not (low < value < high or value == high == ceiling):
             raise ValueError(f"bounds: {name!r} starts at {value:g}, outside its bounds "
                              f"({low:g}, {high:g})")
         if name in LINEAR_SCALE:
@@ -269,6 +288,8 @@ def fit(
     max_iterations: int = 100,
     tolerance: float = 1e-10,
     identifiability_tolerance: float = 1e-5,
+    min_fit_percent: float = SUSPECT_FIT_PERCENT,
+    max_samples: float = MAX_STATE_SAMPLES,
     progress: Callable[[FitProgress], None] | None = None,
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
@@ -286,6 +307,10 @@ def fit(
       segment's end and the next start costs ``continuity_weight`` × the jump in units of the
       channel's spread (angles) or rate spread (rates).
     - ``progress`` is called with a :class:`FitProgress` every Adam step and LM iteration.
+    - ``min_fit_percent`` sets when the result's ``verdict`` is ``"suspect"`` (see
+      :class:`FitResult`); ``max_samples`` bounds the Jacobian (residuals × unknowns).
+
+    Before any work, :func:`check_records` refuses records too short for the unknowns.
 
     Stops when the relative decrease of the loss and the step are below ``tolerance``.
     Raises :class:`FitError` if the start cannot be simulated or the fit diverges.
@@ -301,6 +326,8 @@ def fit(
         raise ValueError(f"segment_duration must be positive, got {segment_duration}")
     if not continuity_weight >= 0:
         raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
+    check_records(records, init, free=free, segment_duration=segment_duration,
+                  estimate_x0=estimate_x0, max_samples=max_samples)
     coordinates = _coordinates(free, init, bounds)
     z_lower = np.array([c.lower for c in coordinates])
     z_upper = np.array([c.upper for c in coordinates])
@@ -419,10 +446,18 @@ def fit(
     if not math.isfinite(current):
         raise FitError("the fit diverged (non-finite loss)")
 
-    return _summarise(z, r, current, np.asarray(linearize_jit(z)[0]), unpack,
-                      segs=segs, free=free, coordinates=coordinates, method=method,
-                      coulomb_smoothing=coulomb_smoothing, iterations=iterations,
-                      converged=converged, identifiability_tolerance=identifiability_tolerance)
+    try:
+        result = _summarise(z, r, current, np.asarray(linearize_jit(z)[0]), unpack,
+                            segs=segs, free=free, coordinates=coordinates, method=method,
+                            coulomb_smoothing=coulomb_smoothing, iterations=iterations,
+                            converged=converged,
+                            identifiability_tolerance=identifiability_tolerance)
+    except ParamsError as err:  # e.g. an exp() that overflowed to inf
+        raise FitError(f"the fit ended outside the physical laws: {err}") from None
+    reasons = suspect_reasons(result, init, records, min_fit_percent=min_fit_percent)
+    return result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)
+
+
 
 
 def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,

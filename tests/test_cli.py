@@ -127,12 +127,17 @@ def test_plot_and_force(tmp_path, capsys):
     printed = run_ok(capsys, simulate_args(out, "--plot", str(png)))
     assert f"and a plot to {png}" in printed
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000
-    out.write_text("old\n")
-    png.write_bytes(b"old")
-    run_ok(capsys, simulate_args(out, "--plot", str(png), "--force"))
-    assert out.read_text().startswith(HEADER + "\n")
+    before = out.read_bytes()
+    run_ok(capsys, simulate_args(out, "--plot", str(png), "--force", spec="step:2"))
+    assert out.read_text().startswith(HEADER + "\n") and out.read_bytes() != before
     assert png.read_bytes()[:4] == b"\x89PNG"
-    assert sorted(os.listdir(tmp_path)) == ["sim.csv", "sim.png"]  # no temporary files left
+    # no temporary files left; the manifest records both outputs
+    assert sorted(os.listdir(tmp_path)) == [".sysid-manifest.json", "sim.csv", "sim.png"]
+    # --force replaces only what sysid wrote and is unchanged since
+    png.write_bytes(b"edited by the user")
+    status = main(simulate_args(out, "--plot", str(png), "--force"))
+    assert status == 2 and "changed since sysid wrote it" in capsys.readouterr().err
+    assert png.read_bytes() == b"edited by the user"
 
 
 def test_ode_on_the_vertical_link(tmp_path, capsys):
@@ -305,9 +310,11 @@ def test_unexpected_plot_error_propagates_and_leaves_nothing(tmp_path, monkeypat
     def fail(traj, path, *, title=None):
         raise RuntimeError("renderer exploded")
 
+    assert main(simulate_args(tmp_path / "sim.csv")) == 0
+    kept = (tmp_path / "sim.csv").read_bytes()
     monkeypatch.setattr(sysid.plots, "plot_trajectory", fail)
-    (tmp_path / "sim.csv").write_text("keep\n")
     with pytest.raises(RuntimeError, match="renderer exploded"):
-        main(simulate_args(tmp_path / "sim.csv", "--plot", str(tmp_path / "sim.png"), "--force"))
-    assert [p.name for p in tmp_path.iterdir()] == ["sim.csv"]
-    assert (tmp_path / "sim.csv").read_text() == "keep\n"
+        main(simulate_args(tmp_path / "sim.csv", "--plot", str(tmp_path / "sim.png"), "--force",
+                           spec="step:2"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".sysid-manifest.json", "sim.csv"]
+    assert (tmp_path / "sim.csv").read_bytes() == kept

@@ -361,12 +361,15 @@ def test_synthesize_function_matches_the_command(clean):
 
 
 def test_force_overwrites_both_files(tmp_path, capsys):
+    # --force replaces sysid's own earlier output (audit G19: not a file sysid did not write)
     out = tmp_path / "f.csv"
-    out.write_text("old\n")
-    sidecar_path(out).write_text("old\n")
+    run_synth(capsys, out, spec="step:1")
+    first = out.read_bytes()
     run_synth(capsys, out, "--force")
-    assert json.loads(sidecar_path(out).read_text())["source"] == "sysid synth"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "f.csv.json"]
+    assert out.read_bytes() != first
+    assert json.loads(sidecar_path(out).read_text())["input"] == "prbs:1:1"
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"f.csv", "f.csv.json"} <= names and not any("tmp" in name for name in names)
 
 
 SYNTH_BAD_INPUT = {

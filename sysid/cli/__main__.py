@@ -1,0 +1,5 @@
+"""``python -m sysid.cli``: the ``sysid`` command."""
+
+from . import main
+
+raise SystemExit(main())

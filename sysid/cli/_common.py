@@ -1,0 +1,343 @@
+"""What the commands share: one-line errors, argument parsing helpers, the checked reading of
+parameters, records and inputs, and the planning and committing of outputs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+import sysid
+
+from .. import data, limits, outputs, signals
+from ..errors import OutputError, ParamsError, SysidError
+from ..params import validate
+
+
+class CommandError(SysidError):
+    """Bad input (status 2) or a failed run (status 1), reported as one line."""
+
+    def __init__(self, message: str, *, status: int = 2):
+        super().__init__(message)
+        self.status = status
+
+
+class UsageError(Exception):
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (no usage dump), reported by ``main``."""
+
+    def error(self, message: str):
+        raise UsageError(self.prog, message)
+
+
+class Terminated(Exception):
+    """SIGTERM, raised in the main thread like SIGINT's KeyboardInterrupt."""
+
+
+# --- the outputs of this run, for the interrupt message ---------------------------------------
+
+
+class Run:
+    """The state of one ``main`` call: the planned outputs and the signal that arrived."""
+
+    def __init__(self) -> None:
+        self.targets: list[outputs.FolderTarget | outputs.FileTargets] = []
+        self.signalled: int | None = None
+
+    def on_signal(self, signum: int, frame) -> None:
+        self.signalled = signum
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated
+
+    def check_signals(self) -> None:
+        """Raise now if a signal arrived whose exception something swallowed (JAX's garbage
+        collection callbacks do), so the output is never written after a Ctrl-C."""
+        if self.signalled == signal.SIGINT:
+            raise KeyboardInterrupt
+        if self.signalled is not None:
+            raise Terminated
+
+    def interrupted_message(self) -> str:
+        written = [t for t in self.targets if t.committed]
+        if written:
+            return "interrupted after the output was written; it is complete"
+        if any(t.existed for t in self.targets):
+            return "interrupted; the previous output is unchanged"
+        return "interrupted; nothing was written"
+
+    def close(self) -> None:
+        for target in self.targets:
+            target.close()
+
+
+RUN = Run()
+"""The current command's run (replaced by each ``main`` call)."""
+
+
+def new_run() -> Run:
+    global RUN
+    RUN = Run()
+    return RUN
+
+
+def plan_folder(text: str, flag: str, *, force: bool, command: str,
+                inputs: Iterable[str] = ()) -> outputs.FolderTarget:
+    """The checked, locked output folder of ``flag`` (see :func:`sysid.outputs.plan_folder`)."""
+    try:
+        target = outputs.plan_folder(text, force=force, command=command, label=f"{flag} {text}",
+                                     inputs=inputs)
+    except OutputError as err:
+        raise CommandError(str(err)) from None
+    RUN.targets.append(target)
+    return target
+
+
+def file_targets(command: str) -> outputs.FileTargets:
+    targets = outputs.FileTargets(command)
+    RUN.targets.append(targets)
+    return targets
+
+
+def plan_file(targets: outputs.FileTargets, text: str, flag: str, *, force: bool,
+              inputs: Iterable[str] = ()) -> Path:
+    """The checked, locked output file of ``flag``, added to ``targets``."""
+    try:
+        return outputs.plan_file(targets, text, force=force, label=f"{flag} {text}",
+                                 inputs=inputs)
+    except OutputError as err:
+        raise CommandError(str(err)) from None
+
+
+def commit_files(targets: outputs.FileTargets,
+                 writers: Mapping[Path, Callable[[Path], None]]) -> None:
+    """Write every planned file at once (nothing if a signal has arrived)."""
+    RUN.check_signals()
+    try:
+        targets.commit(writers)
+    except OutputError as err:
+        raise CommandError(str(err), status=1) from None
+    except OSError as err:
+        raise CommandError(f"cannot write {err.filename or 'the output'} ({err.strerror})",
+                           status=1) from None
+
+
+def commit_folder(target: outputs.FolderTarget, fill: Callable[[Path], object]):
+    """Fill a staging folder and swap it in as the target (nothing if a signal arrived)."""
+    RUN.check_signals()
+    try:
+        return target.commit(lambda folder: (fill(folder), RUN.check_signals())[0])
+    except OutputError as err:
+        raise CommandError(str(err), status=1) from None
+    except OSError as err:
+        raise CommandError(f"cannot write {target.label} ({err.strerror})", status=1) from None
+
+
+def json_writer(document: dict) -> Callable[[Path], None]:
+    """A writer of ``document`` as indented JSON, for :func:`commit_files`."""
+    return lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n")
+
+
+def json_and_plot_paths(args: argparse.Namespace, command: str
+                        ) -> tuple[outputs.FileTargets, Path | None, Path | None]:
+    """The checked ``--json`` and ``--plot`` paths (None where not given), locked."""
+    targets = file_targets(command)
+    json_path = plan_file(targets, args.json, "--json", force=args.force) if args.json else None
+    plot_path = plan_file(targets, args.plot, "--plot", force=args.force) if args.plot else None
+    return targets, json_path, plot_path
+
+
+# --- arguments -------------------------------------------------------------------------------
+
+
+def add_params_arguments(command: argparse.ArgumentParser, *, required: bool = True) -> None:
+    """``--params`` and its ``--set`` overrides."""
+    command.add_argument("--params", required=required, metavar="SET|PATH.json",
+                         help="a named parameter set (quanser2010, thesis_vertical) or a JSON "
+                         "file (e.g. a fit's params.json)")
+    command.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                         help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+
+
+def add_model_arguments(command: argparse.ArgumentParser) -> None:
+    """The options ``simulate`` and ``synth`` share: parameters, input, record, x0."""
+    add_params_arguments(command)
+    command.add_argument("--input", required=True, metavar="SPEC",
+                         help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
+                         "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
+                         "sample); A in V")
+    command.add_argument("--duration", required=True, type=float, metavar="S",
+                         help="record length in s: N = round(duration/dt) samples")
+    command.add_argument("--dt", required=True, type=float, metavar="S", help="sample time in s")
+    command.add_argument("--x0", metavar="TH,AL,THD,ALD",
+                         help="initial state in rad and rad/s (default 0)")
+
+
+def add_output_options(command: argparse.ArgumentParser, *, folder: bool = False) -> None:
+    """``--force`` and ``--max-samples``, which every command takes."""
+    command.add_argument("--force", action="store_true",
+                         help=("replace a previous sysid output folder (only one sysid wrote, "
+                               "unchanged since)") if folder else
+                         "overwrite output files that sysid wrote before (unchanged since)")
+    command.add_argument("--max-samples", type=float, default=float(limits.MAX_STATE_SAMPLES),
+                         metavar="N",
+                         help="ceiling on the work asked for, in state samples (time samples x "
+                         "batch x states; default %(default).0e, about 0.8 GB of float64)")
+
+
+NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt",
+                   "--step", "--band", "--step-deg", "--vmax", "--max-alpha-deg",
+                   "--max-overshoot-pct", "--horizon", "--wn", "--zeta", "--max-duration",
+                   "--vtol", "--max-samples", "--min-fit")
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--x0 -0.1,0,0,0`` → ``--x0=-0.1,0,0,0``: argparse would read the value as an option
+    (it only knows plain negatives like ``-1`` and ``-0.5``, not ``-1e-3``), and a one-line
+    range error is clearer than "expected one argument"."""
+    joined: list[str] = []
+    tokens = iter(argv)
+    for token in tokens:
+        if token in NUMERIC_OPTIONS:
+            value = next(tokens, None)
+            if value is not None and value.startswith("-") and value[1:2] in "0123456789.":
+                joined.append(f"{token}={value}")
+                continue
+            joined.append(token)
+            if value is not None:
+                joined.append(value)
+            continue
+        joined.append(token)
+    return joined
+
+
+def report(prog: str, message: str) -> None:
+    print(f"{prog}: error: {message}".replace("\n", " "), file=sys.stderr)
+
+
+def check_positive(value: float, flag: str, unit: str) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise CommandError(f"{flag} must be a positive, finite number of {unit}, got {value:g}")
+
+
+def max_samples(args: argparse.Namespace) -> float:
+    """The checked ``--max-samples`` ceiling."""
+    value = args.max_samples
+    if not (math.isfinite(value) and value >= 1):
+        raise CommandError(f"--max-samples must be a number of state samples >= 1, got "
+                           f"{value:g}")
+    return value
+
+
+def check_work(count: float, *, what: str, argument: str, args: argparse.Namespace) -> None:
+    """Refuse work past ``--max-samples`` before anything is allocated."""
+    try:
+        limits.check_work(count, what=what, argument=argument, limit=max_samples(args))
+    except SysidError as err:
+        raise CommandError(str(err)) from None
+
+
+def record_length(duration: float, dt: float, *, args: argparse.Namespace, states: int = 4,
+                  batch: int = 1, duration_flag: str = "--duration") -> tuple[int, float]:
+    """N = round(duration/dt) after checking both and the work N·batch·states."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise CommandError(f"--dt must be a positive, finite number of seconds, got {dt:g}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise CommandError(f"{duration_flag} must be a positive, finite number of seconds, "
+                           f"got {duration:g}")
+    check_work(duration / dt * states * batch, argument=f"{duration_flag} or --dt", args=args,
+               what=f"a {duration:g} s record at {dt:g} s")
+    n = round(duration / dt)
+    if n < 2:
+        raise CommandError(f"{duration_flag} {duration:g} s at --dt {dt:g} s gives N = {n} "
+                           "samples; at least 2 are needed")
+    return n, dt
+
+
+def initial_state(text: str | None) -> np.ndarray | None:
+    if text is None:
+        return None
+    fields = text.split(",")
+    if len(fields) != 4:
+        raise CommandError(f"--x0 {text!r}: needs 4 comma-separated numbers TH,AL,THD,ALD "
+                           f"(rad, rad, rad/s, rad/s), got {len(fields)}")
+    values = []
+    for name, field in zip(sysid.STATE_NAMES, fields, strict=True):
+        try:
+            value = float(field)
+        except ValueError:
+            raise CommandError(f"--x0 {text!r}: {name} {field!r} is not a number") from None
+        if not math.isfinite(value):
+            raise CommandError(f"--x0 {text!r}: {name} {field!r} is not finite")
+        values.append(value)
+    return np.array(values)
+
+
+def parameters(source: str, overrides: list[str], *, flag: str = "--params"
+               ) -> tuple[sysid.Params, str]:
+    """The ``--params`` (or ``--init``) set with the ``--set`` overrides, and a label."""
+    try:
+        base = sysid.load_params(source)
+    except ParamsError as err:
+        raise CommandError(f"{flag}: {err}") from None
+    changes: dict[str, float] = {}
+    given: dict[str, str] = {}
+    for item in overrides:
+        for assignment in item.split(","):
+            name, sep, text = (part.strip() for part in assignment.partition("="))
+            if not sep or not name:
+                raise CommandError(f"--set {item!r}: expected NAME=VALUE, got {assignment!r}")
+            try:
+                changes[name] = float(text)
+                given[name] = text
+            except ValueError:
+                raise CommandError(f"--set {name}: value {text!r} is not a number") from None
+    if not changes:
+        return base, source
+    try:
+        merged = validate({**base.to_dict(), **changes}, source="--set")
+        params = base.replace(**{name: merged[name] for name in changes})
+    except ParamsError as err:
+        raise CommandError(str(err)) from None
+    label = f"{source} with " + ", ".join(f"{k}={v}" for k, v in given.items())
+    return params, label
+
+
+def voltage(spec: str, n: int, dt: float, *, args: argparse.Namespace) -> np.ndarray:
+    """The ``--input`` record of ``n`` samples at ``dt`` s."""
+    if spec.startswith("file:"):
+        return read_voltage_csv(spec[len("file:"):], n)
+    try:
+        return signals.from_spec(spec, n, dt, max_samples=max_samples(args))
+    except signals.SignalError as err:
+        raise CommandError(f"--input: {err}") from None
+
+
+def read_voltage_csv(name: str, n: int) -> np.ndarray:
+    """Column ``u`` of a CSV file with a header row; exactly ``n`` data rows, all finite."""
+    where = f"--input file:{name}"
+    if not name:
+        raise CommandError(f"{where}: no file name after 'file:' (expected file:PATH.csv)")
+    try:
+        u = data.read_csv_columns(name, {"u": "u"})["u"]
+    except data.DataError as err:
+        raise CommandError(f"--input: {err}") from None
+    if len(u) != n:
+        raise CommandError(f"{where}: has {len(u)} data rows in column 'u', but "
+                           f"round(duration/dt) = {n} are needed")
+    return u
+
+
+def finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None

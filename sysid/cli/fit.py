@@ -1,0 +1,247 @@
+"""``sysid fit``: the free parameters from logged records, with intervals, a verdict and an
+output folder (result.json, params.json, fit.png)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import sysid
+
+from .. import data, fit_checks
+from ..simulate import METHODS
+from ._common import (
+    CommandError,
+    add_output_options,
+    commit_folder,
+    max_samples,
+    parameters,
+    plan_folder,
+)
+
+SUSPECT_STATUS = 3
+"""Exit status of a fit that finished with a suspect result (see :attr:`FitResult.verdict`)."""
+
+
+def register(commands) -> None:
+    fit = commands.add_parser(
+        "fit", help="fit the physical parameters to logged records, with uncertainty",
+        description="Fit the free parameters (default Ks,Jl,Km,Kt: identifiable with Jh, Beq, "
+        "Kg, Rm and the efficiencies fixed, MODEL.md section 7) to one or more logs sharing "
+        "them; each log's initial state is estimated. Writes DIR/result.json, DIR/params.json "
+        "(usable by --params/--init) and DIR/fit.png.",
+    )
+    fit.set_defaults(handler=run, prog=fit.prog)
+    fit.add_argument("data", nargs="+", metavar="DATA", help="log files (.csv, .npz, .mat)")
+    fit.add_argument("--init", required=True, metavar="SET|PATH.json",
+                     help="starting parameters: a named set or a JSON file")
+    fit.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override starting parameters (SI)")
+    fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
+                     help="comma-separated free parameters (default %(default)s)")
+    fit.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
+                     help="column names in the logs when they differ from t,u,theta,alpha")
+    fit.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
+                     help="angle unit in the logs (default rad)")
+    fit.add_argument("--method", choices=METHODS, default="zoh",
+                     help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
+    fit.add_argument("--bounds", metavar="NAME=LO:HI[,NAME=LO:HI]",
+                     help="bounds on free parameters in SI (either side may be empty), "
+                     "e.g. Ks=0.5:3,Jl=:0.01")
+    fit.add_argument("--segment", type=float, metavar="SECONDS",
+                     help="multiple shooting: cut each log into segments of about this "
+                     "length, each from its own estimated state (for long or drifting logs)")
+    fit.add_argument("--continuity", type=float, default=100.0, metavar="WEIGHT",
+                     help="with --segment: weight of the jump between segments "
+                     "(default %(default)g; 0 lets every segment restart freely)")
+    fit.add_argument("--validate", nargs="+", default=[], metavar="DATA",
+                     help="logs to report the fitted model's FIT %% on (not fitted; "
+                     "each from its own estimated initial state)")
+    fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    fit.add_argument("--min-fit", type=float, default=fit_checks.SUSPECT_FIT_PERCENT, metavar="PCT",
+                     help="a channel whose FIT %% is below this marks the result suspect "
+                     "(exit status 3; default %(default)g)")
+    add_output_options(fit, folder=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.min_fit) and args.min_fit <= 100):
+        raise CommandError(f"--min-fit must be a FIT percentage <= 100, got {args.min_fit:g}")
+    params, label = parameters(args.init, args.set, flag="--init")
+    free = tuple(name.strip() for name in args.free.split(",") if name.strip())
+    unknown = [name for name in free if name not in sysid.PARAM_NAMES]
+    if unknown or not free:
+        raise CommandError(f"--free {args.free!r}: unknown parameter {unknown[0]!r}"
+                           if unknown else "--free: name at least one parameter")
+    try:
+        columns = data.parse_columns(args.columns) if args.columns else None
+        records = [data.load_experiment(p, columns=columns, units=args.units) for p in args.data]
+        checks = [data.load_experiment(p, columns=columns, units=args.units)
+                  for p in args.validate]
+    except data.DataError as err:
+        raise CommandError(str(err)) from None
+    inputs = [*args.data, *args.validate, *(
+        [args.init] if args.init not in sysid.NAMED_SETS else [])]
+    inputs += [str(data.sidecar_path(p)) for p in [*args.data, *args.validate]]
+    target = plan_folder(args.out, "--out", force=args.force, command="fit", inputs=inputs)
+    bounds = _bounds(args.bounds, free) if args.bounds else None
+    if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
+        raise CommandError(f"--segment must be a positive number of seconds, got {args.segment:g}")
+    if not (math.isfinite(args.continuity) and args.continuity >= 0):
+        raise CommandError(f"--continuity must be a finite weight >= 0, got {args.continuity:g}")
+    samples = sum(len(r.t) for r in records)
+    try:
+        fit_checks.check_records(records, params, free=free, segment_duration=args.segment,
+                               max_samples=max_samples(args))
+    except sysid.SysidError as err:
+        raise CommandError(str(err)) from None
+    print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
+          f"({args.method}) ...", flush=True)
+    try:
+        result = sysid.fit(records, params, free=free, bounds=bounds, method=args.method,
+                           segment_duration=args.segment, continuity_weight=args.continuity,
+                           min_fit_percent=args.min_fit, progress=_show_progress)
+        comparison = (sysid.compare(checks, result.params, method=args.method)
+                      if checks else None)
+    except ValueError as err:
+        raise CommandError(str(err)) from None
+    except sysid.FitError as err:
+        raise CommandError(f"fit failed: {err}", status=1) from None
+    validation = None
+    if comparison is not None:
+        validation = {c: float(np.mean([f[c] for f in comparison.fit_percent]))
+                      for c in ("theta", "alpha")}
+    truth = _sidecar_truth(records)
+    print(_fit_table(result, truth))
+    _print_fit_summary(result, validation)
+    _write_fit(target, result, records, validation, args, title=label)
+    print(f"wrote {args.out}/result.json, params.json and fit.png")
+    if result.verdict != "ok":
+        print(f"verdict: SUSPECT ({'; '.join(result.suspect_reasons)}); exit status "
+              f"{SUSPECT_STATUS}")
+        return SUSPECT_STATUS
+    return 0
+
+
+def _show_progress(report: sysid.FitProgress) -> None:
+    """One line on stderr per LM iteration and every 25 Adam steps."""
+    if report.stage == "lm" or report.iteration % 25 == 0:
+        stage = "Levenberg-Marquardt" if report.stage == "lm" else "Adam warm start"
+        print(f"  {stage} {report.iteration:3d}: loss {report.loss:.6g}", file=sys.stderr,
+              flush=True)
+
+
+def _bounds(text: str, free: tuple[str, ...]) -> dict[str, tuple[float | None, float | None]]:
+    bounds: dict[str, tuple[float | None, float | None]] = {}
+    for item in (part.strip() for part in text.split(",")):
+        name, sep, span = item.partition("=")
+        low, colon, high = span.partition(":")
+        if not sep or not colon:
+            raise CommandError(f"--bounds {item!r}: expected NAME=LO:HI (either side may be "
+                               "empty)")
+        name = name.strip()
+        if name not in free:
+            raise CommandError(f"--bounds {item!r}: {name!r} is not among --free")
+        limits = []
+        for side, value in (("lower", low), ("upper", high)):
+            value = value.strip()
+            try:
+                number = float(value) if value else None
+            except ValueError:
+                raise CommandError(f"--bounds {item!r}: {side} bound {value!r} is not a "
+                                   "number") from None
+            if number is not None and not math.isfinite(number):
+                raise CommandError(f"--bounds {item!r}: {side} bound must be finite")
+            limits.append(number)
+        bounds[name] = (limits[0], limits[1])
+    return bounds
+
+
+def _sidecar_truth(records) -> dict[str, float] | None:
+    sidecar = records[0].metadata.get("sidecar")
+    if isinstance(sidecar, dict) and isinstance(sidecar.get("params"), dict):
+        return sidecar["params"]
+    return None
+
+
+def _fit_table(result, truth: dict[str, float] | None) -> str:
+    lines = [f"{'parameter':<10} {'estimate':>13} {'± std':>11} {'95 % interval':>27}"
+             + (f" {'true':>13}" if truth else "")]
+    for name in sysid.PARAM_NAMES:
+        value = getattr(result.params, name)
+        if name in result.free:
+            std, ci = result.std[name], result.ci95[name]
+            spread = (f"{std:11.3e}" if std is not None else
+                      f"{'(at bound)':>11}" if name in result.at_bound else
+                      f"{'(not ident.)':>11}")
+            interval = f"[{ci[0]:.5g}, {ci[1]:.5g}]" if ci is not None else "—"
+            row = f"{name:<10} {value:13.6g} {spread} {interval:>27}"
+            if truth and name in truth:
+                row += f" {truth[name]:13.6g}"
+            lines.append(row)
+    return "\n".join(lines)
+
+
+def _print_fit_summary(result, validation) -> None:
+    fits = "; ".join(f"θ {f['theta']:.2f} %, α {f['alpha']:.2f} %" for f in result.fit_percent)
+    print(f"FIT: {fits}" + (f" | validation: θ {validation['theta']:.2f} %, "
+                            f"α {validation['alpha']:.2f} %" if validation else ""))
+    status = "converged" if result.converged else "NOT converged"
+    print(f"{status} after {result.iterations} Levenberg-Marquardt iterations, "
+          f"loss {result.loss:.6g}")
+    for name in result.at_bound:
+        print(f"warning: {name} ended at its bound; no interval is given for it")
+    for i, fit_white in enumerate(result.whiteness):
+        coloured = [c for c, test in fit_white.items() if not test.white]
+        if coloured:
+            print(f"note: record {i + 1}: the residuals of {' and '.join(coloured)} are not "
+                  "white (Ljung-Box, 1 %): the model leaves structure in the data")
+    for combo in result.identifiability.unidentifiable:
+        product = " · ".join(f"{k}^{v:g}" for k, v in combo.items())
+        print(f"warning: the data cannot determine {product}: fix one of "
+              f"{', '.join(combo)} (no interval is given for them)")
+
+
+def _write_fit(target, result, records, validation, args, *, title: str) -> None:
+    """Write the three files into a fresh folder beside ``--out``, then swap it in."""
+    from ..plots import plot_fit
+
+    ident = result.identifiability
+    document = {
+        "params": {name: {"value": float(getattr(result.params, name)),
+                          "free": name in result.free, "std": result.std[name],
+                          "ci95": list(result.ci95[name]) if result.ci95[name] else None}
+                   for name in sysid.PARAM_NAMES},
+        "fit_percent": {c: float(np.mean([f[c] for f in result.fit_percent]))
+                        for c in ("theta", "alpha")},
+        "fit_percent_per_record": result.fit_percent,
+        "validation_fit_percent": validation,
+        "x0": [[float(v) for v in x0] for x0 in result.x0],
+        "at_bound": list(result.at_bound), "segments": result.segments,
+        "whiteness": [{c: {"p_value": test.p_value, "white": test.white,
+                           "fraction_outside": test.fraction_outside}
+                       for c, test in fit_white.items()} for fit_white in result.whiteness],
+        "converged": result.converged, "iterations": result.iterations,
+        "loss": result.loss,
+        "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,
+                            "singular_values": [float(v) for v in ident.singular_values],
+                            "unidentifiable": ident.unidentifiable},
+        "correlation": np.where(np.isfinite(result.correlation), result.correlation,
+                                0.0)[:len(result.free), :len(result.free)].tolist(),
+        "data": [str(p) for p in args.data], "validate": [str(p) for p in args.validate],
+        "method": args.method, "verdict": result.verdict,
+        "suspect_reasons": list(result.suspect_reasons), "min_fit_percent": args.min_fit,
+        "sysid_version": sysid.__version__,
+    }
+
+    def fill(folder: Path) -> None:
+        (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
+        sysid.save_params(result.params, folder / "params.json")
+        plot_fit(records, result.states, folder / "fit.png", title=f"fit from {title}")
+
+    commit_folder(target, fill)
