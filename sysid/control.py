@@ -19,12 +19,12 @@ import functools
 import math
 from typing import NamedTuple
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import scipy.signal
 from jax import Array
 from jax.typing import ArrayLike
@@ -32,10 +32,17 @@ from jax.typing import ArrayLike
 from .analysis import step_metrics
 from .errors import ArgumentError, ParamsError, WorkLimitError
 from .limits import MAX_GRID_PLANTS, MAX_STATE_SAMPLES, check_work
-from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
+from .model import (
+    COULOMB_SMOOTHING,
+    least_damped_pair,
+    linear_model,
+    rate_coefficients,
+    state_rates,
+)
 from .params import PARAM_NAMES, Params
 from .shaping import Shaper, shape_command
 from .simulate import SimulationError, check_dt, discretize
+from .stepper import adaptive_step, tsit5_step
 
 PLANTS = ("linear", "nonlinear")
 VELOCITIES = ("exact", "filtered")
@@ -81,46 +88,24 @@ def _nonlinear_step(coefficients, substeps: int, dt, rtol: float, atol: float,
     """One sample of the nonlinear plant for the batch (state (4, B)): ``substeps`` equal
     Tsit5 steps, each error estimate kept (the largest error ratio is returned), or with
     ``substeps == ADAPTIVE`` a ``diffeqsolve`` with a PID controller (inf when it fails)."""
-    tableau = diffrax.Tsit5.tableau
-
     def rates(y, u):
         return jnp.stack(jnp.broadcast_arrays(*state_rates(
             coefficients, y[0], y[1], y[2], y[3], u, coulomb_smoothing=coulomb_smoothing)))
 
     if substeps == ADAPTIVE:
-        def worst_rms(error):
-            return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=0)))
-
-        term = diffrax.ODETerm(lambda t, y, u: rates(y, u))
-        controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
-
         def adaptive(y, u):
-            sol = diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, dt, dt, y, args=u,
-                                      stepsize_controller=controller,
-                                      saveat=diffrax.SaveAt(t1=True), max_steps=max_steps,
-                                      throw=False)
-            failed = sol.result != diffrax.RESULTS.successful
-            return sol.ys[-1], jnp.where(failed, jnp.inf, 0.0).astype(y.dtype)
+            y1, failed = adaptive_step(rates, y, u, dt, rtol=rtol, atol=atol,
+                                       max_steps=max_steps)
+            return y1, jnp.where(failed, jnp.inf, 0.0).astype(y.dtype)
 
         return adaptive
 
     h = dt / substeps
 
-    def combine(y, weights, ks):
-        terms = [float(w) * k for w, k in zip(weights, ks, strict=False) if w != 0]
-        return y + h * sum(terms[1:], terms[0])
-
     def substep(carry, _):
         y, worst, u = carry
-        ks = [rates(y, u)]
-        for row in tableau.a_lower:
-            ks.append(rates(combine(y, row, ks), u))
-        y1 = combine(y, tableau.b_sol, ks)
-        err = combine(jnp.zeros_like(y), tableau.b_error, ks)
-        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
-        worst = jnp.maximum(worst, jax.lax.stop_gradient(
-            jnp.max(jnp.sqrt(jnp.mean((err / scale) ** 2, axis=0)))))
-        return (y1, worst, u), None
+        y1, ratio = tsit5_step(rates, y, u, h, rtol=rtol, atol=atol)
+        return (y1, jnp.maximum(worst, ratio), u), None
 
     def step(y, u):
         start = (y, jnp.zeros((), y.dtype), jnp.broadcast_to(u, y.shape[1:]))
@@ -315,12 +300,11 @@ def loop_mode(params: Params, gains: ArrayLike) -> tuple[float, float]:
     lin = linear_model(params)
     gains = np.asarray(gains, dtype=float)
     poles = np.linalg.eigvals(np.asarray(lin.A, float) - np.asarray(lin.B, float) @ gains[None])
-    pairs = poles[poles.imag > 1e-9]
-    if pairs.size == 0:
+    _, omega, zeta = least_damped_pair(poles)
+    if not np.isfinite(zeta):
         raise ArgumentError("the closed loop has no oscillatory pole pair to shape",
                             argument="gains")
-    pair = pairs[np.argmin(-pairs.real / np.abs(pairs))]
-    return float(abs(pair)), float(-pair.real / abs(pair))
+    return float(omega), float(zeta)
 
 
 # --- metrics ---------------------------------------------------------------------------------

@@ -10,7 +10,6 @@ message naming the file, the column and the (1-based data) row.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import json
@@ -18,11 +17,12 @@ import math
 import os
 import re
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import ArgumentError
 from .errors import DataError as DataError
@@ -480,8 +480,8 @@ def save_experiment(experiment: Experiment, path: str | os.PathLike, *,
 
     If ``experiment.metadata`` has a ``"sidecar"``, it is written as JSON to ``<path>.json``
     too. Each file goes to a temporary file in the same folder first and is then renamed, so
-    a failure leaves no partial file. Raises ``FileExistsError`` if a target exists and
-    ``overwrite`` is False.
+    a failure leaves no partial file (:func:`sysid.outputs.write_atomically`). Raises
+    ``FileExistsError`` if a target exists and ``overwrite`` is False.
     """
     path = Path(path)
     sidecar = experiment.metadata.get("sidecar")
@@ -490,21 +490,23 @@ def save_experiment(experiment: Experiment, path: str | os.PathLike, *,
         for target in targets:
             if target.exists() or target.is_symlink():
                 raise FileExistsError(f"{target} exists (pass overwrite=True to replace it)")
-    temporaries = [target.with_name(f".{target.name}.tmp-{os.getpid()}") for target in targets]
+    from .outputs import write_atomically
+
     table = np.column_stack([experiment.t, experiment.u, experiment.theta, experiment.alpha])
-    try:
-        with open(temporaries[0], "w", newline="") as stream:
-            stream.write(",".join(SIGNALS) + "\n")
-            # repr of a float is the shortest text that reads back to the same float64
-            stream.writelines(",".join(map(repr, row)) + "\n" for row in table.tolist())
-        if sidecar is not None:
-            temporaries[1].write_text(json.dumps(sidecar, indent=2) + "\n", encoding="utf-8")
-        for tmp, target in zip(temporaries, targets, strict=True):
-            os.replace(tmp, target)
-    finally:
-        for tmp in temporaries:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+    write_atomically(path, lambda tmp: write_csv(tmp, SIGNALS, table))
+    if sidecar is not None:
+        write_atomically(targets[1], lambda tmp: tmp.write_text(
+            json.dumps(sidecar, indent=2) + "\n", encoding="utf-8"))
+
+
+def write_csv(path: str | os.PathLike, columns: Sequence[str], table: ArrayLike) -> None:
+    """Write ``table`` (N, len(columns)) under a header row of ``columns``, each float as
+    its ``repr`` (the shortest text that reads back to the same float64). The one CSV
+    writer (``save_experiment``, ``sysid simulate``)."""
+    rows = np.asarray(table, dtype=float)
+    with open(path, "w", newline="") as stream:
+        stream.write(",".join(columns) + "\n")
+        stream.writelines(",".join(map(repr, row)) + "\n" for row in rows.tolist())
 
 
 # --- the real Quanser SRV02 flexible-link logs (../shared/data/real) ------------------------

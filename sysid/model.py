@@ -202,6 +202,30 @@ class Modes(eqx.Module):
     damping_ratio: np.ndarray
 
 
+def pair_damping(poles: ArrayLike) -> np.ndarray:
+    """ζ = −Re λ/|λ| of each pole λ (..., n) that is the upper member of a complex pair
+    (Im λ > 1e-9·max(|λ|, 1)), +inf for real poles and lower members; shape (..., n)."""
+    poles = np.asarray(poles)
+    magnitude = np.abs(poles)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(poles.imag > 1e-9 * np.maximum(magnitude, 1.0), -poles.real / magnitude,
+                        np.inf)
+
+
+def least_damped_pair(poles: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The least-damped complex pole pair among ``poles`` (..., n): its index along the last
+    axis (of the member with Im > 0), its natural frequency ωn = |λ| [rad/s] and damping ζ;
+    ωn and ζ are NaN (the index arbitrary) where there is no complex pair. The one routine
+    behind :func:`modes`, the shaper's arm mode and the closed loop's mode."""
+    poles = np.asarray(poles)
+    zeta = pair_damping(poles)
+    best = np.argmin(zeta, axis=-1)
+    zeta_best = np.take_along_axis(zeta, best[..., None], -1)[..., 0]
+    omega_best = np.take_along_axis(np.abs(poles), best[..., None], -1)[..., 0]
+    has_pair = np.isfinite(zeta_best)
+    return best, np.where(has_pair, omega_best, np.nan), np.where(has_pair, zeta_best, np.nan)
+
+
 def modes(params: Params, *, gravity: bool = True) -> Modes:
     """Poles, the three natural frequencies of MODEL.md §3 and the damping of the arm mode.
 
@@ -220,12 +244,7 @@ def modes(params: Params, *, gravity: bool = True) -> Modes:
     order = np.argsort(-poles.real, axis=-1, kind="stable")
     poles = np.take_along_axis(poles, order, -1)
     magnitude = np.abs(poles)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        zeta = np.where(poles.imag > 1e-9 * np.maximum(magnitude, 1.0), -poles.real / magnitude,
-                        np.inf)
-    best = np.argmin(zeta, axis=-1)[..., None]
-    zeta_best = np.take_along_axis(zeta, best, -1)[..., 0]
-    omega_best = np.take_along_axis(magnitude, best, -1)[..., 0]
+    _, omega_best, zeta_best = least_damped_pair(poles)
     has_pair = np.isfinite(zeta_best)
     jh, jl, ks = (np.asarray(v, dtype=float) for v in (params.Jh, params.Jl, params.Ks))
     with np.errstate(invalid="ignore", divide="ignore"):

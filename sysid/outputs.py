@@ -85,17 +85,27 @@ def _manifest_document(kind: str, files: Mapping[str, dict[str, Any]]) -> str:
                        "files": dict(sorted(files.items()))}, indent=2) + "\n"
 
 
-def _write_atomically(path: Path, text: str) -> None:
+def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -> None:
+    """Call ``write(tmp)`` on a temporary name beside ``path``, flush it to disk and rename
+    it into place: ``path`` is the old file or the complete new one, never a partial one.
+    The one atomic single-file writer (``save_params``, ``save_experiment``, manifests)."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.sysid-tmp-{os.getpid()}")
     try:
-        with open(tmp, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    write_atomically(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def _entry(path: Path, command: str) -> dict[str, Any]:

@@ -392,6 +392,6 @@ def save_params(params: Params, path: str | os.PathLike, *, overwrite: bool = Fa
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(values, indent=2) + "\n")
-    os.replace(tmp, path)
+    from .outputs import write_atomically
+
+    write_atomically(path, lambda tmp: tmp.write_text(json.dumps(values, indent=2) + "\n"))

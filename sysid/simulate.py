@@ -34,6 +34,7 @@ from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
 from .params import Params
+from .stepper import adaptive_step, tsit5_step
 
 METHODS = ("zoh", "ode")
 
@@ -168,46 +169,24 @@ def _ode(
 
     coefficients = rate_coefficients(params)
 
-    def rates(t, y, u_k):
+    def rates(y, u_k):
         return jnp.stack(jnp.broadcast_arrays(*state_rates(
             coefficients, y[0], y[1], y[2], y[3], u_k, coulomb_smoothing=coulomb_smoothing)))
 
-    def worst_rms(error):
-        return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=0)))
-
-    term = diffrax.ODETerm(rates)
-    solver = diffrax.Tsit5()
     adjoint = (diffrax.ForwardMode() if autodiff == "forward"
                else diffrax.RecursiveCheckpointAdjoint(checkpoints=4))
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
-
-    tableau = diffrax.Tsit5.tableau
-
-    def combine(y, weights, ks):
-        terms = [float(w) * k for w, k in zip(weights, ks, strict=False) if w != 0]
-        return y + dt * sum(terms[1:], terms[0])
 
     @jax.checkpoint
     def one_step(y, u_k):
-        # diffrax's Tsit5 tableau, unrolled: its stage loop costs more than the stages here
-        ks = [rates(0.0, y, u_k)]
-        for row in tableau.a_lower:
-            ks.append(rates(0.0, combine(y, row, ks), u_k))
-        y1 = combine(y, tableau.b_sol, ks)
-        y_error = combine(jnp.zeros_like(y), tableau.b_error, ks)
-        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
-        error = jax.lax.stop_gradient(worst_rms(y_error / scale))  # a test, not an output
+        y1, error = tsit5_step(rates, y, u_k, dt, rtol=rtol, atol=atol)
         return y1, (y.T, error)  # rows (B, 4): a cheap final transpose
 
     @jax.checkpoint
     def adaptive_sample(carry, u_k):
         y, failed = carry
-        sol = diffrax.diffeqsolve(
-            term, solver, 0.0, dt, dt, y, args=u_k, stepsize_controller=controller,
-            saveat=diffrax.SaveAt(t1=True), max_steps=max_steps, throw=False,
-            adjoint=adjoint,
-        )
-        return (sol.ys[-1], failed | (sol.result != diffrax.RESULTS.successful)), y.T
+        y1, missed = adaptive_step(rates, y, u_k, dt, rtol=rtol, atol=atol,
+                                   max_steps=max_steps, adjoint=adjoint)
+        return (y1, failed | missed), y.T
 
     def adaptive():
         (_, failed), states = jax.lax.scan(adaptive_sample, (x0.T, jnp.array(False)), u.T)

@@ -15,7 +15,7 @@ import scipy.integrate
 
 import sysid
 from sysid import shaping
-from sysid.shaping import Shaper
+from sysid.shaping import Shaper, _vibration
 
 WN = 2 * math.pi * 3.0
 ZETA = 0.02
@@ -366,9 +366,9 @@ def test_minimax_design_beats_ei_ei2_and_zvdd(wn, zeta):
 
 def test_designs_do_not_recompile():
     shaping.design(WN, ZETA, max_duration=TD, band=0.2)
-    sizes = [f._cache_size() for f in (shaping._v2_jac, shaping._v2_only)]
+    sizes = [f._cache_size() for f in (_vibration._v2_jac, _vibration._v2_only)]
     d = shaping.design(1.3 * WN, 0.04, max_duration=1.3 * TD, band=0.2)
-    assert [f._cache_size() for f in (shaping._v2_jac, shaping._v2_only)] == sizes
+    assert [f._cache_size() for f in (_vibration._v2_jac, _vibration._v2_only)] == sizes
     assert d.elapsed_s < 10
 
 

@@ -94,7 +94,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     t = dt * np.arange(n)
     table = np.column_stack([t, u, x, x[:, 0] + x[:, 1]])
     title = f"{label}: {args.input}, {args.method}, dt = {dt * 1e3:g} ms"
-    writers = {out: lambda tmp: _write_csv(tmp, table)}
+    writers = {out: lambda tmp: data.write_csv(tmp, CSV_COLUMNS, table)}
     if plot is not None:
         def draw(tmp: Path) -> None:
             from ..plots import plot_trajectory  # matplotlib only when a plot is asked for
@@ -176,10 +176,3 @@ def _run(params: sysid.Params, u: np.ndarray, *, dt: float, x0: np.ndarray | Non
         return np.asarray(sysid.simulate(params, u, dt=dt, x0=x0, method=method).x)
     except sysid.SimulationError as err:
         raise CommandError(f"simulation failed: {err}", status=1) from None
-
-
-def _write_csv(path: Path, table: np.ndarray) -> None:
-    with open(path, "w", newline="") as stream:
-        stream.write(",".join(CSV_COLUMNS) + "\n")
-        # repr of a float is the shortest text that reads back to the same float64
-        stream.writelines(",".join(map(repr, row)) + "\n" for row in table.tolist())
