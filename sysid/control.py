@@ -41,10 +41,11 @@ from .model import (
 )
 from .params import PARAM_NAMES, Params
 from .shaping import Shaper, shape_command
+from .simulate import METHODS as SIMULATION_METHODS
 from .simulate import SimulationError, check_dt, discretize
 from .stepper import adaptive_step, tsit5_step
 
-PLANTS = ("linear", "nonlinear")
+METHODS = SIMULATION_METHODS
 VELOCITIES = ("exact", "filtered")
 LQR_WEIGHTS = (np.diag([170.0, 50.0, 0.2, 2.0]), np.eye(1))
 """The Quanser setup's LQR weights Q = diag(170, 50, 0.2, 2), R = 1 (MODEL.md §6)."""
@@ -116,9 +117,9 @@ def _nonlinear_step(coefficients, substeps: int, dt, rtol: float, atol: float,
 
 
 @functools.partial(jax.jit, static_argnames=(
-    "dt", "vmax", "plant", "velocity", "filter_hz", "filter_zeta", "substeps", "rtol", "atol",
+    "dt", "vmax", "method", "velocity", "filter_hz", "filter_zeta", "substeps", "rtol", "atol",
     "coulomb_smoothing"))
-def _loop(params, gains, reference, x0, *, dt, vmax, plant, velocity, filter_hz, filter_zeta,
+def _loop(params, gains, reference, x0, *, dt, vmax, method, velocity, filter_hz, filter_zeta,
           substeps, rtol, atol, coulomb_smoothing):
     dtype = reference.dtype
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype), params)
@@ -132,7 +133,7 @@ def _loop(params, gains, reference, x0, *, dt, vmax, plant, velocity, filter_hz,
     x_start = jnp.broadcast_to(x0, batch + (4,)).reshape(flat, 4).T  # (4, B)
     p = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, batch).reshape(flat), params)
 
-    if plant == "linear":
+    if method == "zoh":
         ad, bd = discretize(p, dt)  # (B, 4, 4), (B, 4)
         ad, bd = jnp.moveaxis(ad, 0, -1), bd.T  # (4, 4, B), (4, B)
 
@@ -174,7 +175,7 @@ def closed_loop(
     *,
     dt: float = 0.002,
     vmax: float = 10.0,
-    plant: str = "linear",
+    method: str = "zoh",
     velocity: str = "exact",
     filter_hz: float = 50.0,
     filter_zeta: float = 0.9,
@@ -188,19 +189,20 @@ def closed_loop(
 
     ``gains`` (..., 4) is K for [θ, α, θ̇, α̇]; ``reference`` (..., N) the hub reference
     θ_ref,k [rad] at each sample (shape it before, e.g. with a shaper); parameter fields,
-    gains, reference and ``x0`` (..., 4) broadcast over leading batch axes. ``plant`` is
-    ``"linear"`` (exact ZOH) or ``"nonlinear"`` (Tsit5, ``substeps`` equal steps per sample,
-    each step's error estimate checked against ``rtol``/``atol``; by default one, and where
-    a step misses the tolerances — e.g. the stiff smoothed Coulomb friction of a fitted hub
-    — the record is run again with diffrax's adaptive Tsit5 within every sample
-    (``substeps=ADAPTIVE`` asks for that directly; inside a caller's jit only the first is
-    tried)); ``velocity`` ``"exact"`` or
-    ``"filtered"`` (the dirty derivative at ``filter_hz`` and ``filter_zeta``). Raises
+    gains, reference and ``x0`` (..., 4) broadcast over leading batch axes. ``method`` is
+    ``"zoh"`` (the exact ZOH of the linear model) or ``"ode"`` (the nonlinear model, Tsit5,
+    ``substeps`` equal steps per sample, each step's error estimate checked against
+    ``rtol``/``atol``; by default one, and where a step misses the tolerances — e.g. the
+    stiff smoothed Coulomb friction of a fitted hub — the record is run again with diffrax's
+    adaptive Tsit5 within every sample (``substeps=ADAPTIVE`` asks for that directly; inside
+    a caller's jit only the first is tried)); ``velocity`` ``"exact"`` or ``"filtered"`` (the
+    dirty derivative at ``filter_hz`` and ``filter_zeta``). Raises
     :class:`~sysid.simulate.SimulationError` when a nonlinear step misses its tolerance or
     a state becomes non-finite (inside a caller's jit: an equinox runtime error).
     """
-    if plant not in PLANTS:
-        raise ArgumentError(f"plant must be one of {PLANTS}, got {plant!r}", argument="plant")
+    if method not in METHODS:
+        raise ArgumentError(f"method must be one of {METHODS}, got {method!r}",
+                            argument="method")
     if velocity not in VELOCITIES:
         raise ArgumentError(f"velocity must be one of {VELOCITIES}, got {velocity!r}",
                             argument="velocity")
@@ -227,10 +229,10 @@ def closed_loop(
                             argument="gains")
     x0 = jnp.zeros(4, reference.dtype) if x0 is None else jnp.asarray(x0, reference.dtype)
     tries = [substeps] if substeps is not None else (
-        [1] if plant == "linear" else [1, ADAPTIVE])
+        [1] if method == "zoh" else [1, ADAPTIVE])
     for count in tries:
         x, u, error, finite = _loop(params, gains, reference, x0, dt=float(dt),
-                                    vmax=float(vmax), plant=plant, velocity=velocity,
+                                    vmax=float(vmax), method=method, velocity=velocity,
                                     filter_hz=float(filter_hz), filter_zeta=float(filter_zeta),
                                     substeps=count, rtol=float(rtol), atol=float(atol),
                                     coulomb_smoothing=float(coulomb_smoothing))
@@ -506,9 +508,9 @@ def _unpack(z, scale, base_shaper, co_design: bool, n_impulses: int):
 
 
 @functools.partial(jax.jit, static_argnames=("n", "dt", "vmax", "velocity", "co_design",
-                                             "n_impulses", "plant", "substeps"))
+                                             "n_impulses", "method", "substeps"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
-                 n, dt, vmax, velocity, co_design, n_impulses, plant, substeps):
+                 n, dt, vmax, velocity, co_design, n_impulses, method, substeps):
     """Squared constraint violations (and a small tracking term) of a design, and its
     gradient; jitted once per static layout so that repeated designs do not recompile."""
 
@@ -517,7 +519,7 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
         t = jnp.arange(n) * dt
         reference = _step_reference(step, n, dt, None if sh is None else Shaper(*sh))
         x, u, _, _ = _loop(design_set, gains, reference, jnp.zeros(4, reference.dtype), dt=dt,
-                           vmax=vmax, plant=plant, velocity=velocity, filter_hz=50.0,
+                           vmax=vmax, method=method, velocity=velocity, filter_hz=50.0,
                            filter_zeta=0.9, substeps=substeps, rtol=1e-6, atol=1e-9,
                            coulomb_smoothing=COULOMB_SMOOTHING)
         sign = jnp.sign(step)
@@ -555,7 +557,7 @@ def tune(
     max_overshoot_pct: float = 2.0,
     stability_margin: float = 3.0,
     velocity: str = "exact",
-    plant: str = "linear",
+    method: str = "zoh",
     design_substeps: int = 4,
     init: ArrayLike | None = None,
     shaper=None,
@@ -569,7 +571,7 @@ def tune(
 
     The loop is simulated as the rig runs it (sampled at ``dt``, ZOH, clipped to ±``vmax``,
     ``velocity`` exact or filtered), for a hub step of ``step`` rad over ``horizon`` s, on
-    the linear plant or with ``plant="nonlinear"`` on the nonlinear one (gravity, hub
+    the linear plant (``method="zoh"``) or with ``method="ode"`` on the nonlinear one (gravity, hub
     Coulomb friction; the gradients then go through ``design_substeps`` fixed Tsit5 steps
     per sample, and every measured metric through :func:`closed_loop`'s checked solver).
     Constraints: max |α| ≤ ``max_alpha_deg``, tip overshoot ≤ ``max_overshoot_pct``, every
@@ -612,8 +614,9 @@ def tune(
     if velocity not in VELOCITIES:
         raise ArgumentError(f"velocity must be one of {VELOCITIES}, got {velocity!r}",
                             argument="velocity")
-    if plant not in PLANTS:
-        raise ArgumentError(f"plant must be one of {PLANTS}, got {plant!r}", argument="plant")
+    if method not in METHODS:
+        raise ArgumentError(f"method must be one of {METHODS}, got {method!r}",
+                            argument="method")
     if not (isinstance(design_substeps, int) and design_substeps >= 1):
         raise ArgumentError(f"design_substeps must be an integer >= 1, got {design_substeps!r}",
                             argument="design_substeps")
@@ -641,7 +644,7 @@ def tune(
 
     def metrics_of(gains, sh, where):
         ref = _step_reference(step, n, dt, sh)
-        return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax, plant=plant,
+        return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax, method=method,
                                         velocity=velocity), band=band)
 
     def search(z, base_shaper, design_co):
@@ -659,8 +662,8 @@ def tune(
             evaluations += 1
             v, g = _tuning_loss(jnp.asarray(zz), target, design_set, scale, fixed, step, limits,
                                 ad, bd, n=n, dt=dt, vmax=vmax, velocity=velocity,
-                                co_design=design_co, n_impulses=n_imp, plant=plant,
-                                substeps=1 if plant == "linear" else design_substeps)
+                                co_design=design_co, n_impulses=n_imp, method=method,
+                                substeps=1 if method == "zoh" else design_substeps)
             return float(v), np.asarray(g, float)
 
         def measure(zz):

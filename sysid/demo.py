@@ -124,7 +124,7 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
         loops[name] = control.closed_loop(grid, gains[name], reference[name])
         worst = control.loop_metrics(loops[name])
         check_loop = control.closed_loop(fitted, gains[name], reference[name],
-                                         plant="nonlinear", velocity="filtered")
+                                         method="ode", velocity="filtered")
         closed[name] = {"K": [float(v) for v in gains[name]],
                         "shaper": (None if name == "LQR" else
                                    (tuned.shaper if name == "tuned" else

@@ -64,18 +64,18 @@ def test_nonlinear_loop_agrees_with_linear_for_small_motion_and_differs_for_larg
     k = control.lqr(V)
     small = control.step_reference(math.radians(2.0), 2.0, DT)
     lin = control.closed_loop(V, k, small)
-    nl = control.closed_loop(V, k, small, plant="nonlinear")
+    nl = control.closed_loop(V, k, small, method="ode")
     assert float(jnp.max(jnp.abs(lin.tip - nl.tip))) < 2e-3 * math.radians(2.0)
     big = control.step_reference(math.radians(60.0), 2.0, DT)
     gap = float(jnp.max(jnp.abs(control.closed_loop(V, k, big).tip
-                                - control.closed_loop(V, k, big, plant="nonlinear").tip)))
+                                - control.closed_loop(V, k, big, method="ode").tip)))
     assert gap > 0.02 * math.radians(60.0)
     # the per-step error estimate is checked: an impossible tolerance is reported
     with pytest.raises(sysid.SimulationError, match="substeps"):
-        control.closed_loop(V, k, big, plant="nonlinear", rtol=1e-15, atol=1e-18, substeps=1)
+        control.closed_loop(V, k, big, method="ode", rtol=1e-15, atol=1e-18, substeps=1)
     # two sub-steps per sample change the answer by far less than the tolerance
-    two = control.closed_loop(V, k, big, plant="nonlinear", substeps=2)
-    nl_big = control.closed_loop(V, k, big, plant="nonlinear")
+    two = control.closed_loop(V, k, big, method="ode", substeps=2)
+    nl_big = control.closed_loop(V, k, big, method="ode")
     assert float(jnp.max(jnp.abs(two.x - nl_big.x))) < 1e-6
 
 
@@ -84,9 +84,9 @@ def test_stiff_hub_friction_gets_more_substeps_automatically():
     k = control.lqr(rough)
     ref = control.step_reference(STEP, 1.0, DT)
     with pytest.raises(sysid.SimulationError, match="1 sub-steps"):
-        control.closed_loop(rough, k, ref, plant="nonlinear", substeps=1)
-    auto = control.closed_loop(rough, k, ref, plant="nonlinear")  # falls back to adaptive
-    fine = control.closed_loop(rough, k, ref, plant="nonlinear", substeps=64)
+        control.closed_loop(rough, k, ref, method="ode", substeps=1)
+    auto = control.closed_loop(rough, k, ref, method="ode")  # falls back to adaptive
+    fine = control.closed_loop(rough, k, ref, method="ode", substeps=64)
     assert float(jnp.max(jnp.abs(auto.x - fine.x))) < 1e-6
     # friction leaves the hub short of the reference: the loop is not the linear one
     linear = control.closed_loop(rough, k, ref)
@@ -216,9 +216,9 @@ def test_tuning_on_the_nonlinear_plant_pushes_through_hub_friction():
     linear = control.tune(rough, samples=control.grid_samples(rough, {"Ks": 0.2, "Jl": 0.2}),
                           max_overshoot_pct=2.5)
     stuck = control.loop_metrics(control.closed_loop(rough, linear.gains, ref,
-                                                     plant="nonlinear"))
+                                                     method="ode"))
     assert math.isnan(float(stuck.tip_settling_s))  # friction holds the low-gain design back
-    result = control.tune(rough, plant="nonlinear")
+    result = control.tune(rough, method="ode")
     m = result.metrics
     assert result.feasible and float(m.tip_settling_s) <= 0.5
     assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0
@@ -233,7 +233,7 @@ def test_shaped_reference_is_exact_on_the_grid_and_keeps_the_final_value():
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(plant="flexible"), "plant"),
+    (dict(method="flexible"), "method"),
     (dict(velocity="guess"), "velocity"),
     (dict(dt=0.0), "dt"),
     (dict(vmax=-1.0), "vmax"),
@@ -250,8 +250,8 @@ def test_tune_and_grid_bad_input():
         control.tune(Q, step=0.0)
     with pytest.raises(ValueError, match="co_design"):
         control.tune(Q, co_design=True)
-    with pytest.raises(ValueError, match="plant"):
-        control.tune(Q, plant="flexible")
+    with pytest.raises(ValueError, match="method"):
+        control.tune(Q, method="flexible")
     with pytest.raises(ValueError, match="unknown parameter"):
         control.grid_samples(Q, {"Kx": 0.2})
     with pytest.raises(ValueError, match="spread"):

@@ -203,9 +203,9 @@ CASES: dict[str, Case] = {
     "step_metrics band": case(lambda d: analysis.step_metrics(np.arange(10.0), np.ones(10),
                                                               band=2.0),
                               ArgumentError, "band", "band must be a fraction"),
-    "closed_loop plant": case(lambda d: control.closed_loop(P, np.ones(4), np.ones(5),
-                                                            plant="rigid"),
-                              ArgumentError, "plant", "plant must be one of"),
+    "closed_loop method": case(lambda d: control.closed_loop(P, np.ones(4), np.ones(5),
+                                                             method="rigid"),
+                              ArgumentError, "method", "method must be one of"),
     "shaper of a negative frequency": case(lambda d: shaping.zv(-1.0), ArgumentError, "wn",
                                            "wn must be a positive natural frequency"),
     # CSV rows (D12b, D12c)

@@ -58,9 +58,9 @@ def register(commands) -> None:
                      help="simulated time after the step (default %(default)g s)")
     tun.add_argument("--velocity", choices=control.VELOCITIES, default="exact",
                      help="rates fed back: exact, or the rig's 50 Hz dirty derivative")
-    tun.add_argument("--plant", choices=control.PLANTS, default="linear",
-                     help="design on the linear plant (default) or the nonlinear one "
-                     "(gravity, hub Coulomb friction Tc; slower)")
+    tun.add_argument("--method", choices=control.METHODS, default="zoh",
+                     help="zoh (default): design on the exact ZOH of the linear model; ode: "
+                     "on the nonlinear model (gravity, hub Coulomb friction Tc; slower)")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
     tun.add_argument("--plot", metavar="FILE.png", help="write the closed-loop responses")
     add_output_options(tun)
@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         result = control.tune(params, samples=samples, step=step, dt=args.dt, vmax=args.vmax,
                               horizon=args.horizon, max_alpha_deg=args.max_alpha_deg,
                               max_overshoot_pct=args.max_overshoot_pct,
-                              velocity=args.velocity, plant=args.plant, shaper=shaper,
+                              velocity=args.velocity, method=args.method, shaper=shaper,
                               co_design=args.shaper == "robust", progress=show,
                               max_samples=max_samples(args))
     except sysid.SimulationError as err:
@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
                          "worst_case": None if result.baseline_worst_case is None
                          else result.baseline_worst_case.to_dict()},
         "feasible": result.feasible, "step_deg": args.step_deg, "velocity": args.velocity,
-        "plant": args.plant,
+        "method": args.method,
         "robust": spreads, "limits": {"max_alpha_deg": args.max_alpha_deg,
                                       "max_overshoot_pct": args.max_overshoot_pct},
         "params": label, "seconds": result.seconds, "sysid_version": sysid.__version__,
@@ -179,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
                 evaluate, gains,
                 control.step_reference(step, args.horizon, args.dt, shaper=sh,
                                        max_samples=max_samples(args)),
-                dt=args.dt, vmax=args.vmax, velocity=args.velocity, plant=args.plant)
+                dt=args.dt, vmax=args.vmax, velocity=args.velocity, method=args.method)
             for name, gains, sh in (("LQR", result.baseline_gains, shaper),
                                     ("tuned", result.gains, result.shaper))}
         writers[plot_path] = lambda tmp: plot_closed_loop(
