@@ -119,6 +119,35 @@ class FitResult(NamedTuple):
     verdict: str = "ok"
     suspect_reasons: tuple[str, ...] = ()
 
+    def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
+        parameter's value, whether free, std and 95 % interval; the FIT % (mean over records
+        and per record), the initial states, the diagnostics, the correlation of the free
+        parameters and the verdict. The states and the covariance are left out."""
+        ident = self.identifiability
+        n_free = len(self.free)
+        return {
+            "params": {name: {"value": float(getattr(self.params, name)),
+                              "free": name in self.free, "std": self.std.get(name),
+                              "ci95": list(self.ci95[name]) if self.ci95.get(name) else None}
+                       for name in PARAM_NAMES},
+            "fit_percent": {c: float(np.mean([f[c] for f in self.fit_percent]))
+                            for c in ("theta", "alpha")},
+            "fit_percent_per_record": self.fit_percent,
+            "x0": [[float(v) for v in x0] for x0 in self.x0],
+            "at_bound": list(self.at_bound), "segments": self.segments,
+            "whiteness": [{c: {"p_value": test.p_value, "white": test.white,
+                               "fraction_outside": test.fraction_outside}
+                           for c, test in record.items()} for record in self.whiteness],
+            "converged": self.converged, "iterations": self.iterations, "loss": self.loss,
+            "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,
+                                "singular_values": [float(v) for v in ident.singular_values],
+                                "unidentifiable": ident.unidentifiable},
+            "correlation": np.where(np.isfinite(self.correlation), self.correlation,
+                                    0.0)[:n_free, :n_free].tolist(),
+            "verdict": self.verdict, "suspect_reasons": list(self.suspect_reasons),
+        }
+
 
 class _Segmented(NamedTuple):
     """One record cut into ``count`` segments of ``length`` samples (the last one padded)."""

@@ -228,3 +228,17 @@ def test_compare_estimates_the_initial_state_of_a_validation_record():
     assert scored.fit_percent[0]["theta"] > 99 and scored.fit_percent[0]["alpha"] > 97
     at_rest = sysid.compare(record, Q, estimate_x0=False)
     assert at_rest.fit_percent[0]["alpha"] < scored.fit_percent[0]["alpha"] - 5
+
+
+def test_fit_result_knows_its_json():
+    import json
+
+    record = _record(Q, PRBS[:1500])
+    result = fit(record, Q.replace(Ks=1.0, Jl=2.4e-3))
+    document = json.loads(json.dumps(result.to_dict()))
+    assert document["verdict"] == result.verdict == "ok"
+    assert document["params"]["Ks"]["value"] == pytest.approx(float(result.params.Ks))
+    assert document["params"]["Ks"]["free"] and not document["params"]["Jh"]["free"]
+    assert document["params"]["Ks"]["ci95"] == list(result.ci95["Ks"])
+    assert document["fit_percent_per_record"] == result.fit_percent
+    assert len(document["correlation"]) == len(result.free)

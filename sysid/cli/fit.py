@@ -211,31 +211,11 @@ def _write_fit(target, result, records, validation, args, *, title: str) -> None
     """Write the three files into a fresh folder beside ``--out``, then swap it in."""
     from ..plots import plot_fit
 
-    ident = result.identifiability
     document = {
-        "params": {name: {"value": float(getattr(result.params, name)),
-                          "free": name in result.free, "std": result.std[name],
-                          "ci95": list(result.ci95[name]) if result.ci95[name] else None}
-                   for name in sysid.PARAM_NAMES},
-        "fit_percent": {c: float(np.mean([f[c] for f in result.fit_percent]))
-                        for c in ("theta", "alpha")},
-        "fit_percent_per_record": result.fit_percent,
+        **result.to_dict(),
         "validation_fit_percent": validation,
-        "x0": [[float(v) for v in x0] for x0 in result.x0],
-        "at_bound": list(result.at_bound), "segments": result.segments,
-        "whiteness": [{c: {"p_value": test.p_value, "white": test.white,
-                           "fraction_outside": test.fraction_outside}
-                       for c, test in fit_white.items()} for fit_white in result.whiteness],
-        "converged": result.converged, "iterations": result.iterations,
-        "loss": result.loss,
-        "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,
-                            "singular_values": [float(v) for v in ident.singular_values],
-                            "unidentifiable": ident.unidentifiable},
-        "correlation": np.where(np.isfinite(result.correlation), result.correlation,
-                                0.0)[:len(result.free), :len(result.free)].tolist(),
         "data": [str(p) for p in args.data], "validate": [str(p) for p in args.validate],
-        "method": args.method, "verdict": result.verdict,
-        "suspect_reasons": list(result.suspect_reasons), "min_fit_percent": args.min_fit,
+        "method": args.method, "min_fit_percent": args.min_fit,
         "sysid_version": sysid.__version__,
     }
 
