@@ -40,7 +40,8 @@ class StepMetrics(NamedTuple):
     - ``overshoot_pct``: how far the response goes beyond ``final``, in % of the step
       ``final − initial`` (0 when it never passes it).
     - ``rise_time``: 10 % → 90 % of the step.
-    - ``settling_time``: when the response enters the band ±``band``·|step| about ``final``
+    - ``settling_time``: when the response enters the band ±``settle_band``·|step| about
+      ``final``
       for good.
     - ``settles``: the response stays in that band over the record's last ``tail`` fraction
       and the trend of a line fitted there moves less than the band across it (so a ramp
@@ -79,18 +80,18 @@ def step_metrics(
     t: ArrayLike,
     y: ArrayLike,
     *,
-    band: float = 0.02,
+    settle_band: float = 0.02,
     final: float | None = None,
     initial: float | None = None,
     tail: float = 0.1,
 ) -> StepMetrics:
     """Step metrics (:class:`StepMetrics`) of a response ``y`` (N,) sampled at ``t`` (N,) s.
 
-    The step is taken to start at ``t[0]``. ``band`` is the settling band as a fraction of the
-    step (default 2 %); ``final`` fixes the target value (e.g. the reference in a closed
-    loop) instead of estimating it from the last ``tail`` fraction of the record; ``initial``
-    defaults to ``y[0]``. Crossing times are interpolated between samples and the peak is
-    refined by a parabola through its three samples.
+    The step is taken to start at ``t[0]``. ``settle_band`` is the settling band as a
+    fraction of the step (default 2 %); ``final`` fixes the target value (e.g. the reference
+    in a closed loop) instead of estimating it from the last ``tail`` fraction of the
+    record; ``initial`` defaults to ``y[0]``. Crossing times are interpolated between samples
+    and the peak is refined by a parabola through its three samples.
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -102,8 +103,9 @@ def step_metrics(
                             argument="y" if np.all(np.isfinite(t)) else "t")
     if np.any(np.diff(t) <= 0):
         raise ArgumentError("t must be strictly increasing", argument="t")
-    if not 0 < band < 1:
-        raise ArgumentError(f"band must be a fraction in (0, 1), got {band}", argument="band")
+    if not 0 < settle_band < 1:
+        raise ArgumentError(f"settle_band must be a fraction in (0, 1), got {settle_band}",
+                            argument="settle_band")
     if not 0 < tail < 0.5:
         raise ArgumentError(f"tail must be a fraction in (0, 0.5), got {tail}", argument="tail")
     time = t - t[0]
@@ -135,7 +137,7 @@ def step_metrics(
     if scale == 0.0:
         return StepMetrics(start, target, peak, peak_time, nan, nan, 0.0, True,
                            "constant signal")
-    tolerance = band * scale
+    tolerance = settle_band * scale
     outside = np.abs(y - target) > tolerance
     drift = abs(slope) * (time[-1] - time[tail_start])
     if np.any(outside[tail_start:]) or drift > tolerance:
@@ -210,7 +212,7 @@ def step_response(
     duration: float | None = None,
     dt: float = 0.002,
     method: str = "zoh",
-    band: float = 0.02,
+    settle_band: float = 0.02,
     max_samples: float = MAX_STATE_SAMPLES,
 ) -> StepResponse:
     """Simulate a ``volts`` [V] step from the hanging rest and measure θ, α and tip.
@@ -229,7 +231,8 @@ def step_response(
     traj = simulate(params, u, dt=dt, method=method)
     t = np.asarray(traj.t)
     signals = {"theta": traj.theta, "alpha": traj.alpha, "tip": traj.tip}
-    metrics = {name: step_metrics(t, np.asarray(y), band=band) for name, y in signals.items()}
+    metrics = {name: step_metrics(t, np.asarray(y), settle_band=settle_band)
+               for name, y in signals.items()}
     return StepResponse(traj, metrics, float(volts), method)
 
 

@@ -315,7 +315,7 @@ def loop_mode(params: Params, gains: ArrayLike) -> tuple[float, float]:
 class LoopMetrics(NamedTuple):
     """Step metrics of a closed-loop record (arrays over its batch; NaN where undefined).
 
-    ``tip_settling_s``: when the tip enters ±``band`` of the reference step for good (NaN if
+    ``tip_settling_s``: when the tip enters ±``settle_band`` of the reference step for good (NaN if
     it does not settle within the record); ``tip_overshoot_pct``: tip beyond the final
     reference in % of the step; ``max_alpha_deg``: largest |α|; ``max_voltage``: largest |u|.
     """
@@ -342,7 +342,7 @@ class LoopMetrics(NamedTuple):
         return LoopMetrics(*(worst_of(v) for v in self))
 
 
-def loop_metrics(loop: ClosedLoop, *, band: float = 0.02) -> LoopMetrics:
+def loop_metrics(loop: ClosedLoop, *, settle_band: float = 0.02) -> LoopMetrics:
     """Measure tip settling, tip overshoot, max |α| and max |u| of each record in ``loop``."""
     t = np.asarray(loop.t)
     tip = np.asarray(loop.tip)
@@ -351,7 +351,7 @@ def loop_metrics(loop: ClosedLoop, *, band: float = 0.02) -> LoopMetrics:
     tip2, ref2 = tip.reshape(-1, t.size), ref.reshape(-1, t.size)
     settling, overshoot = [], []
     for y, r in zip(tip2, ref2, strict=True):
-        m = step_metrics(t, y, band=band, final=float(r[-1]), initial=float(y[0]))
+        m = step_metrics(t, y, settle_band=settle_band, final=float(r[-1]), initial=float(y[0]))
         settling.append(m.settling_time)
         overshoot.append(m.overshoot_pct if m.settles else
                          max(0.0, 100 * (np.max(y) - r[-1]) / (r[-1] - y[0])))
@@ -552,7 +552,7 @@ def tune(
     dt: float = 0.002,
     vmax: float = 10.0,
     horizon: float = 1.5,
-    band: float = 0.02,
+    settle_band: float = 0.02,
     max_alpha_deg: float = 3.0,
     max_overshoot_pct: float = 2.0,
     stability_margin: float = 3.0,
@@ -582,7 +582,7 @@ def tune(
     one: the minimax, in epigraph form.
 
     The search lowers a settling target T. For each T, L-BFGS (jax gradients through the
-    loop) minimises the squared violations of the tip band ±``band`` after T and of the
+    loop) minimises the squared violations of the tip band ±``settle_band`` after T and of the
     constraints (with a 5 % margin). A solve whose measured metrics meet the constraints on
     every sample is kept when it settles faster than the best so far; T is lowered by 10 %
     after a success and bisected after a failure, until the bracket is below ``tolerance`` s
@@ -606,8 +606,9 @@ def tune(
                         ("dt", dt), ("vmax", vmax)):
         if not (_is_real(value) and math.isfinite(value) and value > 0):
             raise ArgumentError(f"{name} must be positive, got {value}", argument=name)
-    if not 0 < band < 1:
-        raise ArgumentError(f"band must be a fraction in (0, 1), got {band}", argument="band")
+    if not 0 < settle_band < 1:
+        raise ArgumentError(f"settle_band must be a fraction in (0, 1), got {settle_band}",
+                            argument="settle_band")
     if not stability_margin >= 0:
         raise ArgumentError(f"stability_margin must be >= 0, got {stability_margin}",
                             argument="stability_margin")
@@ -634,7 +635,7 @@ def tune(
     scale = jnp.asarray(np.where(np.abs(k0) > 1e-6, k0, 1.0))
     ad, bd = discretize(design_set, dt)
     ad, bd = ad.reshape(-1, 4, 4), bd.reshape(-1, 4)
-    limits = _Limits(band=0.95 * band * abs(step),
+    limits = _Limits(band=0.95 * settle_band * abs(step),
                      overshoot=0.95 * max_overshoot_pct / 100 * abs(step),
                      alpha=math.radians(0.99 * max_alpha_deg),
                      rho=math.exp(-stability_margin * dt))
@@ -645,7 +646,7 @@ def tune(
     def metrics_of(gains, sh, where):
         ref = _step_reference(step, n, dt, sh)
         return loop_metrics(closed_loop(where, gains, ref, dt=dt, vmax=vmax, method=method,
-                                        velocity=velocity), band=band)
+                                        velocity=velocity), settle_band=settle_band)
 
     def search(z, base_shaper, design_co):
         nonlocal evaluations

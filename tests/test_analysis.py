@@ -61,7 +61,7 @@ def test_second_order_step_metrics_match_closed_forms(wn, zeta):
                  last_root(y, t, 0.98))
     assert m.settling_time == pytest.approx(settle, abs=1e-5)
     # a 5 % band settles earlier
-    assert analysis.step_metrics(t, y(t), band=0.05).settling_time < m.settling_time
+    assert analysis.step_metrics(t, y(t), settle_band=0.05).settling_time < m.settling_time
 
 
 def test_first_order_rise_and_settling_and_no_overshoot():
@@ -89,7 +89,7 @@ def test_given_final_and_negative_step():
 @pytest.mark.parametrize("band", [0.02, 0.05, 0.09])
 def test_ramp_does_not_settle(band):
     t = np.linspace(0, 2, 1001)
-    m = analysis.step_metrics(t, 1.8 * t - 0.3 * (1 - np.exp(-t / 0.05)), band=band)
+    m = analysis.step_metrics(t, 1.8 * t - 0.3 * (1 - np.exp(-t / 0.05)), settle_band=band)
     assert not m.settles
     assert "does not settle" in m.note
     for value in (m.final, m.overshoot_pct, m.rise_time, m.settling_time):
@@ -130,7 +130,7 @@ def test_noisy_step_is_measured_within_the_noise():
     (dict(t=np.arange(4.0), y=np.arange(4.0)), "length"),
     (dict(t=np.arange(10.0), y=np.r_[np.arange(9.0), np.nan]), "finite"),
     (dict(t=np.r_[0, 2, 1, 3, 4, 5.0], y=np.arange(6.0)), "increasing"),
-    (dict(t=np.arange(10.0), y=np.arange(10.0), band=0), "band"),
+    (dict(t=np.arange(10.0), y=np.arange(10.0), settle_band=0), "settle_band"),
     (dict(t=np.arange(10.0), y=np.arange(10.0), tail=0.7), "tail"),
 ])
 def test_step_metrics_bad_input(kwargs, match):

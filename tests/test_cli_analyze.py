@@ -86,7 +86,7 @@ def test_analyze_set_override_moves_the_arm_mode(tmp_path, capsys):
     (["--params", "quanser2010", "--set", "Ks=-1"], "Ks"),
     (["--params", "quanser2010", "--step", "0"], "--step"),
     (["--params", "quanser2010", "--step", "nan"], "--step"),
-    (["--params", "quanser2010", "--band", "1.5"], "--band"),
+    (["--params", "quanser2010", "--settle-band", "1.5"], "--settle-band"),
     (["--params", "quanser2010", "--dt", "-0.1"], "--dt"),
     (["--params", "quanser2010", "--duration", "0"], "--duration"),
     (["--params", "quanser2010", "--method", "euler"], "--method"),

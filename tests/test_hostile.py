@@ -283,8 +283,8 @@ CASES: dict[str, tuple] = {
     "G31 (new: --min-fit)": (_small, [*FIT, "--min-fit", "nan"], "--min-fit"),
     "G32 (new: a long --out name)": (_small, [*FIT[:-1], LONG], "too long"),
     # analyze
-    "A01": (_nothing, ["analyze", *Q, "--band", "2"], "--band"),
-    "A02": (_nothing, ["analyze", *Q, "--band", "nan"], "--band"),
+    "A01": (_nothing, ["analyze", *Q, "--settle-band", "2"], "--settle-band"),
+    "A02": (_nothing, ["analyze", *Q, "--settle-band", "nan"], "--settle-band"),
     "A03": (_nothing, ["analyze", *Q, "--duration", "1e9"], "--max-samples"),
     "A04": (_nothing, ["analyze", *Q, "--step", "0"], "--step"),
     "A07": (_text("a.json", "mine"), ["analyze", *Q, "--json", "a.json"], "file exists"),

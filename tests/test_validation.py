@@ -200,9 +200,9 @@ CASES: dict[str, Case] = {
         lambda d: analysis.nonlinear_departure(V, [0.1, 0.2], duration=1e9), WorkLimitError,
         "duration/dt", "2 records"),
     # ValueError raises of the modules are ArgumentErrors naming the argument
-    "step_metrics band": case(lambda d: analysis.step_metrics(np.arange(10.0), np.ones(10),
-                                                              band=2.0),
-                              ArgumentError, "band", "band must be a fraction"),
+    "step_metrics settle_band": case(
+        lambda d: analysis.step_metrics(np.arange(10.0), np.ones(10), settle_band=2.0),
+        ArgumentError, "settle_band", "settle_band must be a fraction"),
     "closed_loop method": case(lambda d: control.closed_loop(P, np.ones(4), np.ones(5),
                                                              method="rigid"),
                               ArgumentError, "method", "method must be one of"),

@@ -51,7 +51,7 @@ def register(commands) -> None:
                      help="sample time of the step simulation (default %(default)g s)")
     ana.add_argument("--method", choices=METHODS, default="zoh",
                      help="step on the linear model (zoh, default) or the nonlinear one (ode)")
-    ana.add_argument("--band", type=float, default=0.02, metavar="FRACTION",
+    ana.add_argument("--settle-band", type=float, default=0.02, metavar="FRACTION",
                      help="settling band as a fraction of the step (default %(default)g)")
     ana.add_argument("--no-gravity", action="store_true",
                      help="linearise assuming g = 0, as the thesis does (default: about the "
@@ -69,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
     params, label = parameters(args.params, args.set)
     if not (math.isfinite(args.step) and args.step != 0):
         raise CommandError(f"--step must be a non-zero, finite number of volts, got {args.step:g}")
-    if not 0 < args.band < 1:
-        raise CommandError(f"--band must be a fraction between 0 and 1, got {args.band:g}")
+    if not 0 < args.settle_band < 1:
+        raise CommandError(f"--settle-band must be a fraction between 0 and 1, got "
+                           f"{args.settle_band:g}")
     gravity = not args.no_gravity
     duration = (analysis.default_duration(params, gravity=gravity) if args.duration is None
                 else args.duration)
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     res = analysis.resonances(params, gravity=gravity)
     try:
         step = analysis.step_response(params, volts=args.step, duration=duration, dt=args.dt,
-                                      method=args.method, band=args.band,
+                                      method=args.method, settle_band=args.settle_band,
                                       max_samples=max_samples(args))
     except sysid.SimulationError as err:
         raise CommandError(f"step simulation failed: {err}", status=1) from None
@@ -107,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
                        for name, r in res.items()},
         "step": {name: m.to_dict() for name, m in step.metrics.items()},
         "step_volts": args.step, "step_method": args.method, "step_duration": duration,
-        "dt": args.dt, "band": args.band, "sysid_version": sysid.__version__,
+        "dt": args.dt, "settle_band": args.settle_band, "sysid_version": sysid.__version__,
     }
     writers = {} if json_path is None else {json_path: json_writer(document)}
     written = [] if json_path is None else [str(json_path)]
