@@ -12,7 +12,6 @@ import math
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
@@ -21,6 +20,7 @@ import scipy.signal
 from jax import Array
 from jax.typing import ArrayLike
 
+from ._checks import concrete_reals, first_bad
 from .errors import ArgumentError
 from .limits import MAX_STATE_SAMPLES, check_work
 from .model import OUTPUT_NAMES, STATE_NAMES, LinearModel, linear_model, modes
@@ -319,22 +319,18 @@ def frequency_response(
 def _check_omega(omega) -> None:
     """Refuse a concrete ``omega`` [rad/s] with a NaN, infinite or negative entry (a traced
     one passes unchecked)."""
-    if isinstance(omega, jax.core.Tracer):
-        return
     try:
-        values = np.asarray(omega)
-    except Exception:  # an arbitrary object: numpy's errors vary
-        values = None
-    if values is None or values.dtype.kind not in "iuf":
+        values = concrete_reals(omega)
+    except TypeError:
         raise ArgumentError(f"omega must be real frequencies in rad/s, got {omega!r}",
-                            argument="omega")
+                            argument="omega") from None
+    if values is None:
+        return
     with np.errstate(invalid="ignore"):
-        bad = ~(np.isfinite(values) & (values >= 0))
-    if np.any(bad):
-        i = np.unravel_index(int(np.argmax(bad)), values.shape)
-        where = f" at index {i[0] if len(i) == 1 else i}" if values.ndim else ""
+        found = first_bad(values, ~(np.isfinite(values) & (values >= 0)))
+    if found is not None:
         raise ArgumentError(f"omega must be finite frequencies >= 0 rad/s, got "
-                            f"{float(values[i])!r}{where}", argument="omega")
+                            f"{found[0]!r}{found[1]}", argument="omega")
 
 
 def zeros(system: Params | LinearModel, *, gravity: bool = True) -> dict[str, np.ndarray]:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ._checks import parse_json
 from .errors import ArgumentError
 from .errors import DataError as DataError
 from .params import PARAM_NAMES, Params
@@ -228,17 +229,8 @@ def read_sidecar(path: str | os.PathLike) -> dict[str, Any] | None:
         text = side.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise DataError(f"{side}: cannot read the sidecar ({err})", argument="sidecar") from None
-    try:
-        content = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise DataError(f"{side}: not valid JSON (line {err.lineno}, column {err.colno}: "
-                        f"{err.msg})", argument="sidecar") from None
-    except RecursionError:
-        raise DataError(f"{side}: not a valid sidecar (JSON nested too deeply to parse)",
-                        argument="sidecar") from None
-    except ValueError as err:  # e.g. an integer literal past Python's digit limit
-        raise DataError(f"{side}: not valid JSON ({err})".replace("\n", " "),
-                        argument="sidecar") from None
+    content = parse_json(str(text), where=str(side), error=DataError, argument="sidecar",
+                         expected="a valid sidecar")
     if not isinstance(content, dict):
         raise DataError(f"{side}: the sidecar must be a JSON object, got a JSON "
                         f"{_json_kind(content)}", argument="sidecar")

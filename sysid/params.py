@@ -32,6 +32,7 @@ import jax
 import numpy as np
 from jax.typing import ArrayLike
 
+from ._checks import concrete_reals, first_bad, parse_json
 from .errors import ParamsError as ParamsError
 
 
@@ -165,25 +166,14 @@ def _unit_text(unit: str) -> str:
 def _as_numbers(f: dataclasses.Field, value: object, source: str) -> np.ndarray:
     """``value`` as a float array, or ParamsError when it is not numeric (bool is not)."""
     try:
-        array = np.asarray(value)
-    except Exception:  # an arbitrary object: numpy's errors vary
+        array = concrete_reals(value)
+    except TypeError:
         array = None
-    if (array is None or array.dtype.kind not in "iuf" or isinstance(value, bool)):
+    if array is None:
         raise ParamsError(f"{source}: parameter {f.name!r} must be a number "
                           f"({f.metadata['meaning']}, {_unit_text(f.metadata['unit'])}), "
                           f"got {value!r}", argument=f.name)
     return array.astype(float, copy=False)
-
-
-def _first_bad(values: np.ndarray, bad: np.ndarray) -> tuple[float, str] | None:
-    """The first offending value and, for a batched field, where it is (" at index i")."""
-    if not np.any(bad):
-        return None
-    if values.ndim == 0:
-        return float(values), ""
-    index = tuple(int(i) for i in np.argwhere(bad)[0])
-    shown = index[0] if len(index) == 1 else index
-    return float(values[index]), f" at index {shown} of shape {values.shape}"
 
 
 def _law_problem(f: dataclasses.Field, values: np.ndarray) -> str | None:
@@ -201,7 +191,7 @@ def _law_problem(f: dataclasses.Field, values: np.ndarray) -> str | None:
         else:
             checks.append((~(values >= 0), "must be >= 0"))
     for bad, law in checks:
-        found = _first_bad(values, bad)
+        found = first_bad(values, bad)
         if found is not None:
             value, where = found
             return f"parameter {f.name!r} {law}, got {value!r}{where} {context}"
@@ -364,17 +354,8 @@ def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Para
     except UnicodeDecodeError as err:
         raise ParamsError(f"{key}: not a UTF-8 text (JSON) file (byte {err.start} cannot be "
                           "decoded)", argument="params") from None
-    try:
-        values = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ParamsError(f"{key}: not valid JSON (line {err.lineno}, column {err.colno}: "
-                          f"{err.msg})", argument="params") from None
-    except RecursionError:
-        raise ParamsError(f"{key}: not a flat JSON object of parameter values (nested too "
-                          "deeply to parse)", argument="params") from None
-    except ValueError as err:  # e.g. an integer literal past Python's digit limit
-        raise ParamsError(f"{key}: not valid JSON ({err})".replace("\n", " "),
-                          argument="params") from None
+    values = parse_json(text, where=key, error=ParamsError, argument="params",
+                        expected="a flat JSON object of parameter values")
     if not isinstance(values, dict):
         raise ParamsError(f"{key}: expected a JSON object of parameter values, got a JSON "
                           f"{type(values).__name__}", argument="params")

@@ -30,6 +30,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from ._checks import concrete_reals, first_bad
 from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
@@ -280,24 +281,20 @@ def check_dt(dt: ArrayLike, *, argument: str = "dt") -> None:
     """Raise :class:`~sysid.ArgumentError` unless a concrete sample time ``dt`` [s] (a number
     or an array of any shape) is real, finite and > 0 everywhere; a traced ``dt`` (inside
     ``jit``) passes unchecked."""
-    if isinstance(dt, jax.core.Tracer):
-        return
     try:
-        value = np.asarray(dt)
-    except Exception:  # an arbitrary object: numpy's errors vary
-        value = None
-    if value is None or value.dtype.kind not in "iuf" or value.size == 0:
+        value = concrete_reals(dt)
+    except TypeError:
+        value = np.zeros(0)
+    if value is None:
+        return
+    if value.size == 0:
         raise ArgumentError(f"{argument} must be a positive number of seconds, got {dt!r}",
                             argument=argument)
     with np.errstate(invalid="ignore"):
-        bad = ~(np.isfinite(value) & (value > 0))
-    if np.any(bad):
-        first = float(value[np.unravel_index(int(np.argmax(bad)), value.shape)]) if value.ndim \
-            else float(value)
+        found = first_bad(value, ~(np.isfinite(value) & (value > 0)))
+    if found is not None:
         raise ArgumentError(f"{argument} must be a positive, finite number of seconds, got "
-                            f"{first!r}" + ("" if value.ndim == 0 else
-                                            f" in an array of shape {value.shape}"),
-                            argument=argument)
+                            f"{found[0]!r}{found[1]}", argument=argument)
 
 
 def simulate(
