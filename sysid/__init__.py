@@ -11,6 +11,7 @@ from . import data as data
 from . import fit_checks as fit_checks
 from . import limits as limits
 from . import outputs as outputs
+from . import plants as plants
 from . import shaping as shaping
 from . import signals as signals
 from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse
@@ -80,8 +81,13 @@ from .params import Params as Params
 from .params import check_laws as check_laws
 from .params import load_params as load_params
 from .params import out_of_range as out_of_range
+from .params import read_params as read_params
 from .params import save_params as save_params
 from .params import spring_stiffness as spring_stiffness
+from .plants import FLEXJOINT as FLEXJOINT
+from .plants import FlexLink as FlexLink
+from .plants import Plant as Plant
+from .plants import get_plant as get_plant
 from .shaping import Shaper as Shaper
 from .shaping import ShaperDesign as ShaperDesign
 from .simulate import Trajectory as Trajectory

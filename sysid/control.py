@@ -32,14 +32,9 @@ from jax.typing import ArrayLike
 from .analysis import step_metrics
 from .errors import ArgumentError, ParamsError, WorkLimitError
 from .limits import MAX_GRID_PLANTS, MAX_STATE_SAMPLES, check_work
-from .model import (
-    COULOMB_SMOOTHING,
-    least_damped_pair,
-    linear_model,
-    rate_coefficients,
-    state_rates,
-)
+from .model import COULOMB_SMOOTHING, least_damped_pair, linear_model
 from .params import PARAM_NAMES, Params
+from .plants import FLEXJOINT
 from .shaping import Shaper, shape_command
 from .simulate import METHODS as SIMULATION_METHODS
 from .simulate import SimulationError, check_dt, discretize
@@ -84,14 +79,14 @@ ADAPTIVE = 0
 """``substeps`` value that integrates each sample with diffrax's adaptive Tsit5."""
 
 
-def _nonlinear_step(coefficients, substeps: int, dt, rtol: float, atol: float,
+def _nonlinear_step(plant, coefficients, substeps: int, dt, rtol: float, atol: float,
                     coulomb_smoothing: float, max_steps: int = 4096):
     """One sample of the nonlinear plant for the batch (state (4, B)): ``substeps`` equal
     Tsit5 steps, each error estimate kept (the largest error ratio is returned), or with
     ``substeps == ADAPTIVE`` a ``diffeqsolve`` with a PID controller (inf when it fails)."""
     def rates(y, u):
-        return jnp.stack(jnp.broadcast_arrays(*state_rates(
-            coefficients, y[0], y[1], y[2], y[3], u, coulomb_smoothing=coulomb_smoothing)))
+        return jnp.stack(jnp.broadcast_arrays(*plant.rates(
+            coefficients, y, u, coulomb_smoothing=coulomb_smoothing)))
 
     if substeps == ADAPTIVE:
         def adaptive(y, u):
@@ -140,7 +135,7 @@ def _loop(params, gains, reference, x0, *, dt, vmax, method, velocity, filter_hz
         def advance(x, u):
             return jnp.einsum("rcb,cb->rb", ad, x) + bd * u, jnp.zeros((), dtype)
     else:
-        advance = _nonlinear_step(rate_coefficients(p), substeps, dt, rtol, atol,
+        advance = _nonlinear_step(FLEXJOINT, FLEXJOINT.coefficients(p), substeps, dt, rtol, atol,
                                   coulomb_smoothing)
 
     fa, fb = _filter_matrices(filter_hz, filter_zeta, dt)

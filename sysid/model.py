@@ -13,10 +13,7 @@ All functions are pure and broadcast over leading batch axes of the parameter fi
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -24,138 +21,44 @@ from jax.typing import ArrayLike
 
 from .errors import ParamsError
 from .params import Params, check_laws
+from .plants import FLEXJOINT, LinearModel, Plant, get_plant, motor_gains
 
 COULOMB_SMOOTHING = 0.02
 """Default ε [rad/s] of the smooth Coulomb sign tanh(θ̇/ε)."""
 
-OUTPUT_NAMES: tuple[str, ...] = ("theta", "alpha", "tip")
+OUTPUT_NAMES: tuple[str, ...] = FLEXJOINT.output_names
 """The rows of the output matrix C: hub angle, deflection, tip angle (all rad)."""
 
-STATE_NAMES: tuple[str, ...] = ("theta", "alpha", "theta_dot", "alpha_dot")
-"""The components of the state vector, in order."""
+STATE_NAMES: tuple[str, ...] = FLEXJOINT.state_names
+"""The components of the flexible joint's state vector, in order."""
 
-
-def motor_gains(params: Params) -> tuple[Array, Array]:
-    """Voltage gain bV [N m/V] and back-EMF damping Bemf [N m s/rad] on the load shaft.
-
-    τ = bV·V − Bemf·θ̇ with bV = ηg ηm Kt Kg / Rm and Bemf = ηg ηm Kt Km Kg² / Rm.
-    """
-    p = params
-    gain = jnp.asarray(p.eta_g) * p.eta_m * p.Kt * p.Kg / p.Rm
-    return gain, gain * p.Km * p.Kg
+__all__ = ["LinearModel", "motor_gains"]  # re-exported from sysid.plants
 
 
 def vector_field(
-    params: Params, x: ArrayLike, u: ArrayLike, *, coulomb_smoothing: float = COULOMB_SMOOTHING
+    params: Params, x: ArrayLike, u: ArrayLike, *, coulomb_smoothing: float = COULOMB_SMOOTHING,
+    plant: str | Plant | None = None,
 ) -> Array:
-    """dx/dt, shape (..., 4), at state ``x`` (..., 4) and voltage ``u`` (...) [V]."""
-    x = jnp.asarray(x)
-    rates = state_rates(rate_coefficients(params), *(x[..., i] for i in range(4)), u,
-                        coulomb_smoothing=coulomb_smoothing)
-    return jnp.stack(jnp.broadcast_arrays(*rates), -1)
+    """dx/dt, shape (..., n), at state ``x`` (..., n) and voltage ``u`` (...) [V] of ``plant``
+    (default ``flexjoint``: n = 4); ``u`` is the voltage at the motor (bias and delay are
+    the simulator's, :func:`sysid.simulate.effective_input`)."""
+    return get_plant(plant).vector_field(params, x, u, coulomb_smoothing=coulomb_smoothing)
 
 
-class RateCoefficients(NamedTuple):
-    """The eight combinations of parameters the equations of motion use (SI, per inertia).
-
-    θ̈ = hub_stiffness·α + hub_joint_damping·α̇ − hub_damping·θ̇ − hub_friction·tanh(θ̇/ε)
-        + hub_voltage_gain·V;  θ̈ + α̈ = −tip_stiffness·α − tip_damping·α̇ − tip_gravity·sin(θ+α).
-    Computing them once per simulation keeps divisions and parameter cotangents out of the
-    per-step work.
-    """
-
-    hub_stiffness: Array
-    hub_joint_damping: Array
-    hub_damping: Array
-    hub_friction: Array
-    hub_voltage_gain: Array
-    tip_stiffness: Array
-    tip_damping: Array
-    tip_gravity: Array
-
-
-def rate_coefficients(params: Params) -> RateCoefficients:
-    """The :class:`RateCoefficients` of a parameter set (broadcast over its batch axes)."""
-    p = params
-    b_v, b_emf = motor_gains(p)
-    jh, jl = jnp.asarray(p.Jh), jnp.asarray(p.Jl)
-    return RateCoefficients(
-        hub_stiffness=p.Ks / jh, hub_joint_damping=p.Bl / jh, hub_damping=(p.Beq + b_emf) / jh,
-        hub_friction=p.Tc / jh, hub_voltage_gain=b_v / jh, tip_stiffness=p.Ks / jl,
-        tip_damping=p.Bl / jl, tip_gravity=p.m * p.g * p.h / jl,
-    )
-
-
-def state_rates(
-    c: RateCoefficients, theta, alpha, theta_dot, alpha_dot, u, *,
-    coulomb_smoothing: float = COULOMB_SMOOTHING,
-) -> tuple[Array, Array, Array, Array]:
-    """The four components of dx/dt from the four state components (any broadcast shapes).
-
-    The component form of :func:`vector_field`, for callers that keep the batch on the minor
-    axis and the coefficients outside their time loop (the nonlinear simulator).
-    """
-    hub_acc = (c.hub_stiffness * alpha + c.hub_joint_damping * alpha_dot
-               - c.hub_damping * theta_dot + c.hub_voltage_gain * u
-               - c.hub_friction * jnp.tanh(theta_dot / coulomb_smoothing))
-    tip_acc = (-c.tip_stiffness * alpha - c.tip_damping * alpha_dot
-               - c.tip_gravity * jnp.sin(theta + alpha))
-    return theta_dot, alpha_dot, hub_acc, tip_acc - hub_acc
-
-
-def energy(params: Params, x: ArrayLike) -> Array:
+def energy(params: Params, x: ArrayLike, *, plant: str | Plant | None = None) -> Array:
     """Mechanical energy [J], shape (...): hub and link kinetic, spring and gravity potential."""
-    p = params
-    x = jnp.asarray(x)
-    theta, alpha, theta_dot, alpha_dot = (x[..., i] for i in range(4))
-    kinetic = 0.5 * p.Jh * theta_dot**2 + 0.5 * p.Jl * (theta_dot + alpha_dot) ** 2
-    potential = 0.5 * p.Ks * alpha**2 + p.m * p.g * p.h * (1.0 - jnp.cos(theta + alpha))
-    return kinetic + potential
+    return get_plant(plant).energy(params, x)
 
 
-class LinearModel(eqx.Module):
-    """Continuous-time state space ẋ = A x + B V, y = C x + D V (y = [θ, α, tip]).
-
-    Shapes: ``A`` (..., 4, 4), ``B`` (..., 4, 1), ``C`` (3, 4), ``D`` (3, 1); leading axes
-    follow the parameter batch.
-    """
-
-    A: Array
-    B: Array
-    C: Array
-    D: Array
-
-
-_C = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [1.0, 1.0, 0, 0]])
-
-
-def linear_model(params: Params, *, gravity: bool = True) -> LinearModel:
-    """Closed-form linear model of MODEL.md §3 (viscous damping only; Coulomb friction dropped).
+def linear_model(params: Params, *, gravity: bool = True,
+                 plant: str | Plant | None = None) -> LinearModel:
+    """Closed-form linear model of MODEL.md §3 (§9 for ``flexlink:N``; viscous damping only,
+    Coulomb friction dropped), y = [θ, α_meas, tip].
 
     ``gravity=True`` linearises about the hanging rest (A₄₁ and A₄₂ gain −m g h/Jl; no change
     when g = 0); ``gravity=False`` is the thesis's linearisation "assuming gravity is zero".
     """
-    p = params
-    b_v, b_emf = motor_gains(p)
-    b_eff = p.Beq + b_emf
-    jh, jl = jnp.asarray(p.Jh), jnp.asarray(p.Jl)
-    stiff_sum = p.Ks * (jh + jl) / (jh * jl)
-    grav = p.m * p.g * p.h / jl if gravity else 0.0 * jl
-    zero, one = jnp.zeros_like(jh), jnp.ones_like(jh)
-    rows = [
-        [zero, zero, one, zero],
-        [zero, zero, zero, one],
-        [zero, p.Ks / jh, -b_eff / jh, p.Bl / jh],
-        [-grav, -stiff_sum - grav, b_eff / jh, -p.Bl * (jh + jl) / (jh * jl)],
-    ]
-    shape = jnp.broadcast_shapes(*(jnp.shape(e) for row in rows for e in row))
-    A = jnp.stack([jnp.stack([jnp.broadcast_to(e, shape) for e in row], -1) for row in rows], -2)
-    shape = jnp.broadcast_shapes(shape, jnp.shape(b_v / jh))
-    A = jnp.broadcast_to(A, shape + (4, 4))
-    Bcol = jnp.stack([jnp.broadcast_to(e, shape) for e in (zero, zero, b_v / jh, -b_v / jh)],
-                     -1)[..., None]
-    dtype = A.dtype
-    return LinearModel(A=A, B=Bcol, C=jnp.asarray(_C, dtype), D=jnp.zeros((3, 1), dtype))
+    return get_plant(plant).linear_model(params, gravity=gravity)
 
 
 def linearize(
@@ -164,33 +67,31 @@ def linearize(
     u_eq: ArrayLike = 0.0,
     *,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
+    plant: str | Plant | None = None,
 ) -> LinearModel:
     """Jacobian linearisation of :func:`vector_field` about ``(x_eq, u_eq)`` by autodiff.
 
     Unbatched parameters (``jax.vmap`` it for a batch). ``x_eq`` defaults to the hanging rest
     x = 0. With Tc > 0 the smoothed Coulomb term adds Tc/(ε Jh) of damping at θ̇ = 0.
     """
-    dtype = jnp.result_type(float, *(jnp.asarray(v) for v in jax.tree.leaves(params)))
-    x_eq = jnp.zeros(4, dtype) if x_eq is None else jnp.asarray(x_eq, dtype)
-    u_eq = jnp.asarray(u_eq, dtype)
-
-    def f(x, u):
-        return vector_field(params, x, u, coulomb_smoothing=coulomb_smoothing)
-
-    A, b = jax.jacfwd(f, argnums=(0, 1))(x_eq, u_eq)
-    return LinearModel(A=A, B=b[:, None], C=jnp.asarray(_C, dtype), D=jnp.zeros((3, 1), dtype))
+    return get_plant(plant).linearize(params, x_eq, u_eq, coulomb_smoothing=coulomb_smoothing)
 
 
 class Modes(eqx.Module):
-    """Modal summary of the linear model (MODEL.md §3); leading axes follow the parameter batch.
+    """Modal summary of the linear model (MODEL.md §3, §9); leading axes follow the parameter
+    batch.
 
-    - ``poles`` (..., 4) complex [1/s], sorted by real part (slowest first);
-    - ``pole_hz`` (..., 4): |λ|/2π of each pole; ``pole_damping`` (..., 4): −Re λ/|λ|
+    - ``poles`` (..., n) complex [1/s], sorted by real part (slowest first);
+    - ``pole_hz`` (..., n): |λ|/2π of each pole; ``pole_damping`` (..., n): −Re λ/|λ|
       (1 for a stable real pole, NaN for λ ≈ 0);
-    - ``free_free_hz``: (1/2π)·√(Ks (Jh+Jl)/(Jh Jl)), the thesis's ft (springs only);
-    - ``hub_fixed_hz``: (1/2π)·√(Ks/Jl), the arm mode with the hub held still;
+    - ``free_free_hz``: (1/2π)·√(Ks (Jh+Jl)/(Jh Jl)), the thesis's ft (springs only, mode 1);
+    - ``hub_fixed_hz``: (1/2π)·√(Ks/Jl), mode 1 with the hub held still;
     - ``oscillatory_hz``: |λ|/2π of the least-damped complex pole pair of A (NaN if none);
-    - ``damping_ratio``: −Re λ/|λ| of that pair (NaN if none).
+    - ``damping_ratio``: −Re λ/|λ| of that pair (NaN if none);
+    - ``pair_hz`` and ``pair_damping`` (..., n//2): every complex pole pair, by rising
+      frequency, NaN-padded (a ``flexlink:N`` plant has N).
+
+    The mode-1 frequencies are NaN for a plant without ``Jl`` and ``Ks``.
     """
 
     poles: np.ndarray
@@ -200,6 +101,8 @@ class Modes(eqx.Module):
     hub_fixed_hz: np.ndarray
     oscillatory_hz: np.ndarray
     damping_ratio: np.ndarray
+    pair_hz: np.ndarray
+    pair_damping: np.ndarray
 
 
 def pair_damping(poles: ArrayLike) -> np.ndarray:
@@ -226,16 +129,33 @@ def least_damped_pair(poles: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndar
     return best, np.where(has_pair, omega_best, np.nan), np.where(has_pair, zeta_best, np.nan)
 
 
-def modes(params: Params, *, gravity: bool = True) -> Modes:
-    """Poles, the three natural frequencies of MODEL.md §3 and the damping of the arm mode.
+def oscillatory_pairs(poles: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Every complex pole pair among ``poles`` (..., n): natural frequencies ωn [rad/s] and
+    dampings ζ, each (..., n//2), by rising ωn, NaN-padded where there are fewer pairs."""
+    poles = np.asarray(poles)
+    zeta = pair_damping(poles)
+    is_pair = np.isfinite(zeta)
+    omega = np.where(is_pair, np.abs(poles), np.inf)
+    order = np.argsort(omega, axis=-1, kind="stable")
+    omega = np.take_along_axis(omega, order, -1)[..., : poles.shape[-1] // 2]
+    zeta = np.take_along_axis(zeta, order, -1)[..., : poles.shape[-1] // 2]
+    found = np.isfinite(omega)
+    return np.where(found, omega, np.nan), np.where(found, zeta, np.nan)
+
+
+def modes(params: Params, *, gravity: bool = True, plant: str | Plant | None = None) -> Modes:
+    """Poles, the natural frequencies of MODEL.md §3 and the damping of every oscillatory
+    pair of ``plant`` (default ``flexjoint``).
 
     Evaluated with numpy (not traceable); ``gravity`` as in :func:`linear_model`. Raises
     :class:`~sysid.ParamsError` for a set that breaks a physical law (e.g. one rebuilt by
     ``jax.tree.map``, which bypasses the check on construction) or whose linear model
     overflows.
     """
+    plant = get_plant(plant)
     check_laws(params, source="modes: params")
-    A = np.asarray(linear_model(params, gravity=gravity).A, dtype=float)
+    plant.check_params(params, source="modes: params")
+    A = np.asarray(plant.linear_model(params, gravity=gravity).A, dtype=float)
     if not np.all(np.isfinite(A)):
         raise ParamsError("modes: params: the linear model has non-finite entries (the "
                           "parameter values are too extreme for float arithmetic)",
@@ -246,18 +166,26 @@ def modes(params: Params, *, gravity: bool = True) -> Modes:
     magnitude = np.abs(poles)
     _, omega_best, zeta_best = least_damped_pair(poles)
     has_pair = np.isfinite(zeta_best)
-    jh, jl, ks = (np.asarray(v, dtype=float) for v in (params.Jh, params.Jl, params.Ks))
+    pair_omega, pair_zeta = oscillatory_pairs(poles)
     with np.errstate(invalid="ignore", divide="ignore"):
         tiny = 1e-9 * np.max(magnitude, axis=-1, keepdims=True)
         pole_damping = np.where(magnitude > tiny, -poles.real / magnitude, np.nan)
+        if {"Jl", "Ks"} <= set(plant.param_names):
+            jh, jl, ks = (np.asarray(v, dtype=float) for v in (params.Jh, params.Jl, params.Ks))
+            free_free = np.sqrt(ks * (jh + jl) / (jh * jl)) / (2 * np.pi)
+            hub_fixed = np.sqrt(ks / jl) / (2 * np.pi)
+        else:
+            free_free = hub_fixed = np.full(poles.shape[:-1], np.nan)
     return Modes(
         poles=poles,
         pole_hz=magnitude / (2 * np.pi),
         pole_damping=pole_damping,
-        free_free_hz=np.sqrt(ks * (jh + jl) / (jh * jl)) / (2 * np.pi),
-        hub_fixed_hz=np.sqrt(ks / jl) / (2 * np.pi),
+        free_free_hz=free_free,
+        hub_fixed_hz=hub_fixed,
         oscillatory_hz=np.where(has_pair, omega_best / (2 * np.pi), np.nan),
         damping_ratio=np.where(has_pair, zeta_best, np.nan),
+        pair_hz=pair_omega / (2 * np.pi),
+        pair_damping=pair_zeta,
     )
 
 

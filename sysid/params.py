@@ -35,15 +35,36 @@ from jax.typing import ArrayLike
 from ._checks import concrete_reals, first_bad, parse_json
 from .errors import ParamsError as ParamsError
 
+LAWS = ("positive", "nonnegative", "efficiency", "real", "count")
+"""The physical laws a field may obey: > 0; >= 0; in (0, 1]; any finite real; an integer
+>= 0."""
 
-def _param(unit: str, meaning: str, *, low: float, high: float, positive: bool = False,
-           efficiency: bool = False):
-    """A :class:`Params` field: its unit, meaning, law (``positive``: > 0; ``efficiency``:
-    in (0, 1]; else >= 0) and physical range [``low``, ``high``]."""
+
+def _param(unit: str, meaning: str, *, law: str, low: float, high: float, scale: str,
+           typical: float = 1.0, **default):
+    """A :class:`Params` field: its unit, meaning, ``law`` (one of :data:`LAWS`), physical
+    range [``low``, ``high``], the ``scale`` a fit moves it on (``"log"``, ``"linear"``, or
+    ``"fixed"``: never fitted by gradient) and, for a linear one, its ``typical`` magnitude
+    (the fit's step unit when it starts at 0). ``default`` (``default=…``) makes it
+    optional."""
+    if law not in LAWS or scale not in ("log", "linear", "fixed"):
+        raise ValueError(f"bad field declaration: law {law!r}, scale {scale!r}")
     return eqx.field(
-        metadata={"unit": unit, "meaning": meaning, "positive": positive or efficiency,
-                  "nonnegative": True, "efficiency": efficiency, "range": (low, high)}
+        metadata={"unit": unit, "meaning": meaning, "law": law, "range": (low, high),
+                  "scale": scale, "typical": typical},
+        **default,
     )
+
+
+def _as_delay(value):
+    """The static ``delay`` field as a Python int (rejecting anything not a whole number)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ParamsError(f"Params: parameter 'delay' must be a whole number of samples, got "
+                          f"{value!r} (input delay, samples)", argument="delay")
+    if not (math.isfinite(value) and value == int(value) and value >= 0):
+        raise ParamsError(f"Params: parameter 'delay' must be a whole number of samples >= 0, "
+                          f"got {value!r} (input delay, samples)", argument="delay")
+    return int(value)
 
 
 class Params(eqx.Module):
@@ -71,32 +92,77 @@ class Params(eqx.Module):
     - ``Tc`` (N m) — Coulomb friction torque on the hub (smoothed in the model); >= 0,
       range 0 … 100.
 
+    Optional fields (MODEL.md §9; the defaults leave the model of §2 unchanged):
+
+    - ``u0`` (V) — actuator voltage bias, V_eff = V + u0; any real, default 0.
+    - ``delay`` (samples) — integer input delay d, u_eff,k = u_{k−d} (0 before the record
+      starts); a static field (a Python int, part of the structure, never traced or
+      batched); default 0.
+    - ``gs`` (1) — gauge gain: the deflection channel reads gs·(α₁ + Σ c_i α_i); > 0,
+      default 1.
+    - ``Jl2``, ``Ks2``, ``Bl2``, ``c2`` and ``Jl3``, ``Ks3``, ``Bl3``, ``c3`` — inertia
+      (kg m²), stiffness (N m/rad), damping (N m s/rad) and gauge weight (1) of link modes
+      2 and 3 of the ``flexlink:N`` plant; None (absent) unless that plant needs them.
+
     Construction and :meth:`replace` enforce the laws (the first column) on every concrete
     value and raise :class:`~sysid.ParamsError` naming the field, its meaning, the first
     offending value and the law; :func:`validate` also enforces the ranges.
     """
 
-    Jh: ArrayLike = _param("kg m^2", "hub inertia referred to the load shaft", positive=True,
-                           low=1e-7, high=10.0)
-    Jl: ArrayLike = _param("kg m^2", "arm inertia about the hinge", positive=True,
-                           low=1e-7, high=10.0)
-    Ks: ArrayLike = _param("N m/rad", "joint stiffness of the spring pair", positive=True,
-                           low=1e-4, high=1e4)
+    Jh: ArrayLike = _param("kg m^2", "hub inertia referred to the load shaft", law="positive",
+                           low=1e-7, high=10.0, scale="log")
+    Jl: ArrayLike = _param("kg m^2", "arm inertia about the hinge", law="positive",
+                           low=1e-7, high=10.0, scale="log")
+    Ks: ArrayLike = _param("N m/rad", "joint stiffness of the spring pair", law="positive",
+                           low=1e-4, high=1e4, scale="log")
     Beq: ArrayLike = _param("N m s/rad", "viscous damping on the hub (without back-EMF)",
-                            low=0.0, high=10.0)
+                            law="nonnegative", low=0.0, high=10.0, scale="linear")
     Bl: ArrayLike = _param("N m s/rad", "viscous damping of the joint deflection",
-                           low=0.0, high=10.0)
-    Km: ArrayLike = _param("V s/rad", "motor back-EMF constant", low=0.0, high=10.0)
-    Kt: ArrayLike = _param("N m/A", "motor torque constant", low=0.0, high=10.0)
-    Kg: ArrayLike = _param("1", "gearbox ratio", positive=True, low=1e-2, high=1e4)
-    Rm: ArrayLike = _param("ohm", "armature resistance", positive=True, low=1e-3, high=1e3)
-    eta_g: ArrayLike = _param("1", "gearbox efficiency", efficiency=True, low=0.0, high=1.0)
-    eta_m: ArrayLike = _param("1", "motor efficiency", efficiency=True, low=0.0, high=1.0)
-    m: ArrayLike = _param("kg", "arm mass", low=0.0, high=100.0)
-    h: ArrayLike = _param("m", "hinge to centre-of-gravity distance", low=0.0, high=10.0)
+                           law="nonnegative", low=0.0, high=10.0, scale="linear")
+    Km: ArrayLike = _param("V s/rad", "motor back-EMF constant", law="nonnegative", low=0.0,
+                           high=10.0, scale="log")
+    Kt: ArrayLike = _param("N m/A", "motor torque constant", law="nonnegative", low=0.0, high=10.0,
+                           scale="log")
+    Kg: ArrayLike = _param("1", "gearbox ratio", law="positive", low=1e-2, high=1e4, scale="log")
+    Rm: ArrayLike = _param("ohm", "armature resistance", law="positive", low=1e-3, high=1e3,
+                           scale="log")
+    eta_g: ArrayLike = _param("1", "gearbox efficiency", law="efficiency", low=0.0, high=1.0,
+                              scale="log")
+    eta_m: ArrayLike = _param("1", "motor efficiency", law="efficiency", low=0.0, high=1.0,
+                              scale="log")
+    m: ArrayLike = _param("kg", "arm mass", law="nonnegative", low=0.0, high=100.0, scale="log")
+    h: ArrayLike = _param("m", "hinge to centre-of-gravity distance", law="nonnegative", low=0.0,
+                          high=10.0, scale="log")
     g: ArrayLike = _param("m/s^2", "gravity in the swing plane (0: horizontal rig)",
-                          low=0.0, high=30.0)
-    Tc: ArrayLike = _param("N m", "Coulomb friction torque on the hub", low=0.0, high=100.0)
+                          law="nonnegative", low=0.0, high=30.0, scale="log")
+    Tc: ArrayLike = _param("N m", "Coulomb friction torque on the hub", law="nonnegative", low=0.0,
+                           high=100.0, scale="linear")
+    u0: ArrayLike = _param("V", "actuator (amplifier) voltage bias", law="real", low=-10.0,
+                           high=10.0, scale="linear", typical=0.1, default=0.0)
+    delay: int = eqx.field(static=True, default=0, converter=_as_delay,
+                           metadata={"unit": "samples", "meaning": "input delay",
+                                     "law": "count", "range": (0, 1000), "scale": "fixed",
+                                     "typical": 1.0})
+    gs: ArrayLike = _param("1", "gauge gain of the deflection channel", law="positive",
+                           low=1e-3, high=1e3, scale="log", default=1.0)
+    Jl2: ArrayLike | None = _param("kg m^2", "link mode 2 inertia", law="positive", low=1e-9,
+                                   high=10.0, scale="log", default=None)
+    Ks2: ArrayLike | None = _param("N m/rad", "link mode 2 stiffness", law="positive",
+                                   low=1e-4, high=1e5, scale="log", default=None)
+    Bl2: ArrayLike | None = _param("N m s/rad", "link mode 2 damping", law="nonnegative",
+                                   low=0.0, high=10.0, scale="linear", typical=1e-4,
+                                   default=None)
+    c2: ArrayLike | None = _param("1", "link mode 2 output weight in the gauge", law="real",
+                                  low=-100.0, high=100.0, scale="linear", default=None)
+    Jl3: ArrayLike | None = _param("kg m^2", "link mode 3 inertia", law="positive", low=1e-9,
+                                   high=10.0, scale="log", default=None)
+    Ks3: ArrayLike | None = _param("N m/rad", "link mode 3 stiffness", law="positive",
+                                   low=1e-4, high=1e5, scale="log", default=None)
+    Bl3: ArrayLike | None = _param("N m s/rad", "link mode 3 damping", law="nonnegative",
+                                   low=0.0, high=10.0, scale="linear", typical=1e-4,
+                                   default=None)
+    c3: ArrayLike | None = _param("1", "link mode 3 output weight in the gauge", law="real",
+                                  low=-100.0, high=100.0, scale="linear", default=None)
 
     def __check_init__(self):
         check_laws(self, source="Params")
@@ -111,19 +177,29 @@ class Params(eqx.Module):
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, float]:
-        """The flat ``{name: float}`` mapping of an unbatched parameter set."""
+        """The flat ``{name: float}`` mapping of an unbatched parameter set: the required
+        fields, and the optional ones that are present and differ from their default
+        (``delay`` as an int), so a set of MODEL.md §2 maps as it always has."""
         out = {}
-        for name in PARAM_NAMES:
-            value = np.asarray(getattr(self, name))
+        for f in _FIELDS:
+            name = f.name
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if f.default is not dataclasses.MISSING and not isinstance(
+                    value, jax.core.Tracer) and np.array_equal(value, f.default):
+                continue
+            value = np.asarray(value)
             if value.shape != ():
                 raise ParamsError(f"parameter {name!r} is batched (shape {value.shape}); "
                                   "only a single set can be written as a flat mapping",
                                   argument=name)
-            out[name] = float(value)
+            out[name] = int(value) if name == "delay" else float(value)
         return out
 
     def __str__(self) -> str:
-        return "Params(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in PARAM_NAMES) + ")"
+        return "Params(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in PARAM_NAMES
+                                     if getattr(self, k) is not None) + ")"
 
 
 _FIELDS: tuple[dataclasses.Field, ...] = dataclasses.fields(Params)
@@ -133,6 +209,15 @@ PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in _FIELDS)
 
 PARAM_UNITS: dict[str, str] = {f.name: f.metadata["unit"] for f in _FIELDS}
 """SI unit of each field, for tables and files."""
+
+REQUIRED_PARAMS: tuple[str, ...] = tuple(f.name for f in _FIELDS
+                                         if f.default is dataclasses.MISSING)
+"""The fields every parameter set and file must give (those of MODEL.md §2)."""
+
+PARAM_SCALES: dict[str, str] = {f.name: f.metadata["scale"] for f in _FIELDS}
+"""How a fit moves each field: ``"log"`` (kept positive), ``"linear"`` (may be 0 or signed,
+bounded by its law) or ``"fixed"`` (an integer, chosen by comparing fits, never by
+gradient)."""
 
 PARAM_RANGES: dict[str, tuple[float, float]] = {f.name: f.metadata["range"] for f in _FIELDS}
 """Physical range ``(low, high)`` of each field, both ends inclusive, in its SI unit: two to
@@ -176,25 +261,32 @@ def _as_numbers(f: dataclasses.Field, value: object, source: str) -> np.ndarray:
     return array.astype(float, copy=False)
 
 
+_LAW_TEXT = {"positive": "must be > 0", "nonnegative": "must be >= 0",
+             "efficiency": "is an efficiency and must be in (0, 1]", "real": "must be finite",
+             "count": "must be a whole number >= 0"}
+
+
 def _law_problem(f: dataclasses.Field, values: np.ndarray) -> str | None:
     """What physical law of field ``f`` the float array ``values`` breaks first (None if
-    none): finite, then > 0 / >= 0, then an efficiency's <= 1."""
+    none): finite, then its own law (:data:`LAWS`)."""
     meta = f.metadata
+    law = meta["law"]
     context = f"({meta['meaning']}, {_unit_text(meta['unit'])})"
     with np.errstate(invalid="ignore"):
         checks = [(~np.isfinite(values), "must be finite")]
-        if meta["efficiency"]:
-            checks.append((~((values > 0) & (values <= 1)), "is an efficiency and must be in "
-                                                             "(0, 1]"))
-        elif meta["positive"]:
-            checks.append((~(values > 0), "must be > 0"))
-        else:
-            checks.append((~(values >= 0), "must be >= 0"))
-    for bad, law in checks:
+        if law == "efficiency":
+            checks.append((~((values > 0) & (values <= 1)), _LAW_TEXT[law]))
+        elif law == "positive":
+            checks.append((~(values > 0), _LAW_TEXT[law]))
+        elif law == "nonnegative":
+            checks.append((~(values >= 0), _LAW_TEXT[law]))
+        elif law == "count":
+            checks.append((~((values >= 0) & (values == np.round(values))), _LAW_TEXT[law]))
+    for bad, law_text in checks:
         found = first_bad(values, bad)
         if found is not None:
             value, where = found
-            return f"parameter {f.name!r} {law}, got {value!r}{where} {context}"
+            return f"parameter {f.name!r} {law_text}, got {value!r}{where} {context}"
     return None
 
 
@@ -213,10 +305,12 @@ def validate(values: Mapping[str, object], *, source: str = "parameters",
              ranges: bool = True) -> dict[str, float]:
     """Check a flat mapping of parameter values and return it as floats.
 
-    Rejects unknown and missing keys, non-numbers (a bool is not one), and values that
-    break a physical law (non-finite; non-positive inertia, stiffness, gear ratio or
-    resistance; negative damping, motor constants, mass, length, gravity or friction;
-    efficiencies outside (0, 1]) and, with ``ranges``, values outside
+    Rejects unknown keys and missing required ones (:data:`REQUIRED_PARAMS`; the optional
+    fields take their defaults, a link mode given as null is absent), non-numbers (a bool
+    is not one), and values that break a physical law (non-finite; non-positive inertia,
+    stiffness, gear ratio, resistance or gauge gain; negative damping, motor constants,
+    mass, length, gravity or friction; efficiencies outside (0, 1]; a delay that is not a
+    whole number) and, with ``ranges``, values outside
     :data:`PARAM_RANGES`. ``source`` names the file or set in the one-line
     :class:`~sysid.ParamsError`.
     """
@@ -224,11 +318,14 @@ def validate(values: Mapping[str, object], *, source: str = "parameters",
     if unknown:
         raise ParamsError(f"{source}: unknown parameter {unknown[0]!r} "
                           f"(known: {', '.join(PARAM_NAMES)})", argument=unknown[0])
-    missing = [k for k in PARAM_NAMES if k not in values]
+    missing = [k for k in REQUIRED_PARAMS if k not in values]
     if missing:
         raise ParamsError(f"{source}: missing parameter {missing[0]!r}", argument=missing[0])
     out = {}
     for f in _FIELDS:
+        if f.name not in values or (values[f.name] is None
+                                    and f.default is None):  # an absent link mode
+            continue
         raw = values[f.name]
         if isinstance(raw, bool) or not isinstance(raw, int | float | np.floating | np.integer):
             raise ParamsError(f"{source}: parameter {f.name!r} must be a number, got {raw!r}",
@@ -242,7 +339,7 @@ def validate(values: Mapping[str, object], *, source: str = "parameters",
             problem = _range_problem(f, value)
         if problem is not None:
             raise ParamsError(f"{source}: {problem}", argument=f.name)
-        out[f.name] = value
+        out[f.name] = int(value) if f.metadata["law"] == "count" else value
     return out
 
 
@@ -251,7 +348,11 @@ def out_of_range(params: Params) -> dict[str, str]:
     (``{"Ks": "1e-300 N m/rad is below ..."}``); empty when every value is in range. For
     flagging a fitted estimate as suspect."""
     out = {}
-    for f, value in zip(_FIELDS, params.to_dict().values(), strict=True):
+    present = params.to_dict()
+    for f in _FIELDS:
+        if f.name not in present:
+            continue
+        value = present[f.name]
         low, high = f.metadata["range"]
         if not low <= value <= high:
             side = "below" if value < low else "above" if value > high else "outside"
@@ -331,11 +432,19 @@ def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Para
 
     A file's values are checked by :func:`validate` (physical laws, and with ``ranges`` the
     physical ranges too); any problem, including a file that is not UTF-8 JSON or is nested
-    too deeply to parse, raises one :class:`~sysid.ParamsError` naming the file.
+    too deeply to parse, raises one :class:`~sysid.ParamsError` naming the file. A file's
+    ``"plant"`` entry (written by ``sysid fit``) is read by :func:`read_params`.
     """
+    return read_params(name_or_path, ranges=ranges)[0]
+
+
+def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True
+                ) -> tuple[Params, str | None]:
+    """:func:`load_params`, and the plant spec the file records (its ``"plant"`` entry;
+    None for a named set or a file without one)."""
     key = os.fspath(name_or_path)
     if key in NAMED_SETS:
-        return NAMED_SETS[key]
+        return NAMED_SETS[key], None
     path = Path(key)
     if not path.suffix and not path.exists():
         raise ParamsError(f"unknown parameter set {key!r} (named sets: "
@@ -359,20 +468,27 @@ def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Para
     if not isinstance(values, dict):
         raise ParamsError(f"{key}: expected a JSON object of parameter values, got a JSON "
                           f"{type(values).__name__}", argument="params")
-    return from_dict(values, source=key, ranges=ranges)
+    plant = values.pop("plant", None)
+    if plant is not None and not isinstance(plant, str):
+        raise ParamsError(f"{key}: \"plant\" must be a plant spec string such as "
+                          f"\"flexlink:2\", got {plant!r}", argument="plant")
+    return from_dict(values, source=key, ranges=ranges), plant
 
 
-def save_params(params: Params, path: str | os.PathLike, *, overwrite: bool = False) -> None:
-    """Write an unbatched set as a flat JSON object of SI floats, atomically.
+def save_params(params: Params, path: str | os.PathLike, *, overwrite: bool = False,
+                plant: str | None = None) -> None:
+    """Write an unbatched set as a flat JSON object of SI floats, atomically, with the spec
+    of its ``plant`` as a ``"plant"`` entry when given.
 
     Any set that obeys the physical laws is written, also one outside
     :data:`PARAM_RANGES` (a suspect fit); reading it back then needs
     ``load_params(path, ranges=False)``.
     """
     values = validate(params.to_dict(), source="params", ranges=False)
+    document = {**values} if plant is None else {"plant": plant, **values}
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
     from .outputs import write_atomically
 
-    write_atomically(path, lambda tmp: tmp.write_text(json.dumps(values, indent=2) + "\n"))
+    write_atomically(path, lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n"))

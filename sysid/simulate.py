@@ -33,48 +33,71 @@ from jax.typing import ArrayLike
 from ._checks import concrete_reals, first_bad
 from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
-from .model import COULOMB_SMOOTHING, linear_model, rate_coefficients, state_rates
+from .model import COULOMB_SMOOTHING
 from .params import Params
+from .plants import FLEXJOINT, Plant, get_plant
 from .stepper import adaptive_step, tsit5_step
 
 METHODS = ("zoh", "ode")
 
 
 class Trajectory(eqx.Module):
-    """A simulated (or logged) record. Shapes: ``t`` (N,) s, ``u`` (..., N) V, ``x`` (..., N, 4).
+    """A simulated (or logged) record of a plant. Shapes: ``t`` (N,) s, ``u`` (..., N) V,
+    ``x`` (..., N, n) states, ``output_matrix`` C (p, n) or (..., p, n).
 
-    ``x[..., k, :]`` is the state [θ, α, θ̇, α̇] at ``t[k]``; ``u[..., k]`` is held on
-    [t_k, t_{k+1}).
+    ``x[..., k, :]`` is the state (named by ``state_names``) at ``t[k]``; the outputs
+    :attr:`y` = C x (``output_names``: θ, the deflection as its gauge reads it and the tip
+    for the link plants) are computed on demand; ``u[..., k]`` is the commanded voltage held
+    on [t_k, t_{k+1}).
     """
 
     t: Array
     u: Array
     x: Array
+    output_matrix: Array
+    state_names: tuple[str, ...] = eqx.field(static=True, default=FLEXJOINT.state_names)
+    output_names: tuple[str, ...] = eqx.field(static=True, default=FLEXJOINT.output_names)
+
+    @property
+    def y(self) -> Array:
+        """The outputs (..., N, p)."""
+        return jnp.einsum("...on,...kn->...ko", self.output_matrix, self.x)
+
+    def output(self, name: str) -> Array:
+        """The output ``name`` (..., N): one row of C times the states."""
+        row = jnp.asarray(self.output_matrix)[..., self.output_names.index(name), :]
+        return jnp.einsum("...n,...kn->...k", row, self.x)
+
+    def state(self, name: str) -> Array:
+        """The state component ``name`` (..., N)."""
+        return self.x[..., self.state_names.index(name)]
 
     @property
     def theta(self) -> Array:
         """Hub angle θ [rad], shape (..., N)."""
-        return self.x[..., 0]
+        return self.output("theta")
 
     @property
     def alpha(self) -> Array:
-        """Joint deflection α [rad], shape (..., N)."""
-        return self.x[..., 1]
-
-    @property
-    def theta_dot(self) -> Array:
-        """Hub rate θ̇ [rad/s], shape (..., N)."""
-        return self.x[..., 2]
-
-    @property
-    def alpha_dot(self) -> Array:
-        """Deflection rate α̇ [rad/s], shape (..., N)."""
-        return self.x[..., 3]
+        """Deflection as the gauge reads it [rad], shape (..., N) (α for ``flexjoint``)."""
+        return self.output("alpha")
 
     @property
     def tip(self) -> Array:
-        """Tip angle θ + α [rad], shape (..., N)."""
-        return self.x[..., 0] + self.x[..., 1]
+        """Tip angle θ + Σ α_i [rad], shape (..., N)."""
+        return self.output("tip")
+
+
+def effective_input(params: Params, u: ArrayLike) -> Array:
+    """The voltage reaching the motor, u_eff,k = u_{k−d} + u0 (MODEL.md §9), for records
+    ``u`` (..., N): ``delay`` d samples (0 before the record starts) and the bias ``u0``
+    (broadcast over the parameter batch)."""
+    u = jnp.asarray(u)
+    if params.delay:
+        d = min(params.delay, u.shape[-1])
+        u = jnp.concatenate([jnp.zeros(u.shape[:-1] + (d,), u.dtype), u[..., :u.shape[-1] - d]],
+                            -1)
+    return u + jnp.asarray(params.u0, u.dtype)[..., None]
 
 
 def zoh_matrices(A: ArrayLike, B: ArrayLike, dt: ArrayLike) -> tuple[Array, Array]:
@@ -90,10 +113,11 @@ def zoh_matrices(A: ArrayLike, B: ArrayLike, dt: ArrayLike) -> tuple[Array, Arra
     return e[..., :n, :n], e[..., :n, n:]
 
 
-def discretize(params: Params, dt: ArrayLike) -> tuple[Array, Array]:
-    """Exact ZOH discretisation (:func:`zoh_matrices`) of :func:`~sysid.model.linear_model`
-    about the hanging rest: ``Ad`` (..., 4, 4) and ``Bd`` (..., 4)."""
-    lin = linear_model(params, gravity=True)
+def discretize(params: Params, dt: ArrayLike, *, plant: str | Plant | None = None
+               ) -> tuple[Array, Array]:
+    """Exact ZOH discretisation (:func:`zoh_matrices`) of the plant's linear model about its
+    rest state: ``Ad`` (..., n, n) and ``Bd`` (..., n)."""
+    lin = get_plant(plant).linear_model(params, gravity=True)
     ad, bd = zoh_matrices(lin.A, lin.B, dt)
     return ad, bd[..., 0]
 
@@ -109,15 +133,16 @@ def _block_length(n: int) -> int:
 
 
 def _zoh(ad: Array, bd: Array, u: Array, x0: Array) -> Array:
-    """States (B, N, 4) of x_{k+1} = Ad x_k + Bd u_k; ``ad`` (P,4,4), ``bd`` (P,4), P ∈ {1, B}.
+    """States (B, N, n) of x_{k+1} = Ad x_k + Bd u_k; ``ad`` (P,n,n), ``bd`` (P,n), P ∈ {1, B}.
 
     Blocked so that nearly all work is one matrix product with the output in its final
     layout: the N samples are cut into nb blocks of L; the state at step i of block b is
-    Ad^i s_b + Σ_{j<i} Ad^{i−1−j} Bd u_{b,j}, i.e. [s_b, u_b] (4+L) times a fixed
-    (4+L) × 4L matrix of matrix powers and Markov parameters. Only the block starts s_b are
+    Ad^i s_b + Σ_{j<i} Ad^{i−1−j} Bd u_{b,j}, i.e. [s_b, u_b] (n+L) times a fixed
+    (n+L) × nL matrix of matrix powers and Markov parameters. Only the block starts s_b are
     chained sequentially (nb steps on the whole batch, batch along the minor axis).
     """
     batch, n = u.shape
+    size = ad.shape[-1]
     length = _block_length(n)
     n_blocks = -(-n // length)
     u_blocks = jnp.pad(u, ((0, 0), (0, n_blocks * length - n))).reshape(batch, n_blocks, length)
@@ -125,41 +150,42 @@ def _zoh(ad: Array, bd: Array, u: Array, x0: Array) -> Array:
     def next_power(power, _):
         return power @ ad, power
 
-    eye = jnp.broadcast_to(jnp.eye(4, dtype=ad.dtype), ad.shape)
+    eye = jnp.broadcast_to(jnp.eye(size, dtype=ad.dtype), ad.shape)
     ad_block, powers = jax.lax.scan(next_power, eye, None, length=length)
-    powers = jnp.moveaxis(powers, 0, 1)  # (P, L, 4, 4): Ad^i
-    markov = jnp.einsum("pirc,pc->pir", powers, bd)  # (P, L, 4): Ad^i Bd
+    powers = jnp.moveaxis(powers, 0, 1)  # (P, L, n, n): Ad^i
+    markov = jnp.einsum("pirc,pc->pir", powers, bd)  # (P, L, n): Ad^i Bd
     lag = jnp.arange(length)[:, None] - 1 - jnp.arange(length)[None, :]
     forced = jnp.where((lag >= 0)[None, :, :, None], markov[:, jnp.clip(lag, 0, None)], 0.0)
-    # forced (P, L_i, L_j, 4): response at step i to u_j; the block end is Ad^{L-1-j} Bd u_j
+    # forced (P, L_i, L_j, n): response at step i to u_j; the block end is Ad^{L-1-j} Bd u_j
     ends = jnp.einsum("pjr,bnj->bnr", markov[:, ::-1], u_blocks) if ad.shape[0] == 1 else \
         jnp.einsum("bjr,bnj->bnr", markov[:, ::-1], u_blocks)
-    a_block = jnp.moveaxis(ad_block, 0, -1)  # (4, 4, P)
+    a_block = jnp.moveaxis(ad_block, 0, -1)  # (n, n, P)
 
-    def chain(start, end):  # start, end (4, B)
-        return jnp.stack([sum(a_block[r, c] * start[c] for c in range(4)) for r in range(4)]) \
-            + end, start
+    def chain(start, end):  # start, end (n, B)
+        return jnp.stack([sum(a_block[r, c] * start[c] for c in range(size))
+                          for r in range(size)]) + end, start
 
-    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, 4, B)
-    lhs = jnp.concatenate([jnp.transpose(starts, (2, 0, 1)), u_blocks], -1)  # (B, nb, 4+L)
+    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
+    lhs = jnp.concatenate([jnp.transpose(starts, (2, 0, 1)), u_blocks], -1)  # (B, nb, n+L)
     rhs = jnp.concatenate([jnp.swapaxes(powers, -1, -2).transpose(0, 2, 1, 3),
-                           forced.transpose(0, 2, 1, 3)], 1)  # (P, 4+L, L, 4)
-    rhs = rhs.reshape(rhs.shape[0], 4 + length, 4 * length)
+                           forced.transpose(0, 2, 1, 3)], 1)  # (P, n+L, L, n)
+    rhs = rhs.reshape(rhs.shape[0], size + length, size * length)
     if ad.shape[0] == 1:
-        states = (lhs.reshape(-1, 4 + length) @ rhs[0]).reshape(batch, n_blocks * length, 4)
+        states = (lhs.reshape(-1, size + length) @ rhs[0]).reshape(batch, n_blocks * length,
+                                                                    size)
     else:
-        states = jnp.matmul(lhs, rhs).reshape(batch, n_blocks * length, 4)
+        states = jnp.matmul(lhs, rhs).reshape(batch, n_blocks * length, size)
     return states if n_blocks * length == n else states[:, :n]
 
 
 def _ode(
-    params: Params, u: Array, x0: Array, dt: Array, *, rtol: float, atol: float,
+    plant: Plant, params: Params, u: Array, x0: Array, dt: Array, *, rtol: float, atol: float,
     max_steps: int, coulomb_smoothing: float, autodiff: str,
 ) -> Array:
-    """States (B, N, 4) of the nonlinear model, and whether the solver failed in any sample.
+    """States (B, N, n) of the nonlinear model, and whether the solver failed in any sample.
 
     Parameter leaves have shape () or (B,). The batch is integrated as one system with the
-    state as (4, B), so every operation is vectorised over the batch; steps are shared and
+    state as (n, B), so every operation is vectorised over the batch; steps are shared and
     the error norm is the worst trajectory's RMS error, so each trajectory meets the
     tolerances on its own. The record is first run with one Tsit5 step per sample (diffrax's
     tableau, unrolled); when every step's embedded error estimate meets rtol/atol (the test
@@ -168,11 +194,11 @@ def _ode(
     straight-line first pass keeps the forward pass and its gradient free of loop overhead.
     """
 
-    coefficients = rate_coefficients(params)
+    coefficients = plant.coefficients(params)
 
     def rates(y, u_k):
-        return jnp.stack(jnp.broadcast_arrays(*state_rates(
-            coefficients, y[0], y[1], y[2], y[3], u_k, coulomb_smoothing=coulomb_smoothing)))
+        return jnp.stack(jnp.broadcast_arrays(*plant.rates(
+            coefficients, y, u_k, coulomb_smoothing=coulomb_smoothing)))
 
     adjoint = (diffrax.ForwardMode() if autodiff == "forward"
                else diffrax.RecursiveCheckpointAdjoint(checkpoints=4))
@@ -180,7 +206,7 @@ def _ode(
     @jax.checkpoint
     def one_step(y, u_k):
         y1, error = tsit5_step(rates, y, u_k, dt, rtol=rtol, atol=atol)
-        return y1, (y.T, error)  # rows (B, 4): a cheap final transpose
+        return y1, (y.T, error)  # rows (B, n): a cheap final transpose
 
     @jax.checkpoint
     def adaptive_sample(carry, u_k):
@@ -207,19 +233,22 @@ cache (about 1.2× faster at B = 8192 on a 2-core CPU; ``"zoh"`` gains nothing f
 
 @functools.partial(
     jax.jit,
-    static_argnames=("method", "rtol", "atol", "max_steps", "coulomb_smoothing", "autodiff"),
+    static_argnames=("plant", "method", "rtol", "atol", "max_steps", "coulomb_smoothing",
+                     "autodiff"),
 )
-def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoothing,
+def _simulate(params, u, x0, dt, *, plant, method, rtol, atol, max_steps, coulomb_smoothing,
               autodiff):
-    """(t (N,), x (batch..., N, 4)); parameter leaves are cast to the dtype of ``u``."""
+    """(t (N,), x (batch..., N, n), status); parameter leaves are cast
+    to the dtype of ``u``, which is the commanded voltage (bias and delay applied here)."""
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf, u.dtype), params)
     x0 = x0.astype(u.dtype)
+    size = plant.n_states
     param_batch = jnp.broadcast_shapes(*(leaf.shape for leaf in jax.tree.leaves(params)))
     batch = jnp.broadcast_shapes(param_batch, u.shape[:-1], x0.shape[:-1])
     n = u.shape[-1]
     flat = math.prod(batch)
     u_flat = jnp.broadcast_to(u, batch + (n,)).reshape(flat, n)
-    x0_flat = jnp.broadcast_to(x0, batch + (4,)).reshape(flat, 4)
+    x0_flat = jnp.broadcast_to(x0, batch + (size,)).reshape(flat, size)
 
     def flatten_params(leaf):
         if param_batch == ():
@@ -229,11 +258,14 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
     p_flat = jax.tree.map(flatten_params, params)
 
     def run(p, u_chunk, x0_chunk):
+        u_chunk = effective_input(p, u_chunk)
         if method == "zoh":
-            ad, bd = discretize(p, dt)
-            return _zoh(ad.reshape(-1, 4, 4), bd.reshape(-1, 4), u_chunk, x0_chunk), False
-        return _ode(p, u_chunk, x0_chunk, dt, rtol=rtol, atol=atol, max_steps=max_steps,
-                    coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
+            ad, bd = discretize(p, dt, plant=plant)
+            return _zoh(ad.reshape(-1, size, size), bd.reshape(-1, size), u_chunk,
+                        x0_chunk), False
+        return _ode(plant, p, u_chunk, x0_chunk, dt, rtol=rtol, atol=atol,
+                    max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
+                    autodiff=autodiff)
 
     chunk = _ODE_CHUNK if method == "ode" else flat
     if flat <= chunk:
@@ -260,7 +292,8 @@ def _simulate(params, u, x0, dt, *, method, rtol, atol, max_steps, coulomb_smoot
     # Both recursions carry a non-finite state forward, so the last state tells.
     status = jnp.where(solver_failed, _SOLVER_FAILED,
                        jnp.where(jnp.all(jnp.isfinite(x[:, -1])), _OK, _NON_FINITE))
-    return jnp.arange(n, dtype=u.dtype) * dt, x.reshape(batch + (n, 4)), status
+    x = x.reshape(batch + (n, size))
+    return jnp.arange(n, dtype=u.dtype) * dt, x, status
 
 
 _OK, _NON_FINITE, _SOLVER_FAILED = 0, 1, 2
@@ -304,31 +337,38 @@ def simulate(
     dt: float,
     x0: ArrayLike | None = None,
     method: str = "zoh",
+    plant: str | Plant | None = None,
     rtol: float = 1e-7,
     atol: float = 1e-9,
     max_steps: int = 256,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
     autodiff: str = "reverse",
 ) -> Trajectory:
-    """Simulate voltage records ``u`` (..., N) [V] sampled at ``dt`` [s] from ``x0`` (..., 4).
+    """Simulate voltage records ``u`` (..., N) [V] sampled at ``dt`` [s] from ``x0`` (..., n).
 
-    Leading batch axes of the parameter fields, of ``u`` and of ``x0`` broadcast together;
-    the result has ``x`` of shape (batch..., N, 4) and ``u`` broadcast to (batch..., N).
-    ``method`` is ``"zoh"`` (exact ZOH of the linear model about the hanging rest) or
-    ``"ode"`` (the nonlinear model, adaptive Tsit5 with tolerances ``rtol``/``atol``,
-    restarted at each sample, at most ``max_steps`` steps per sample). Jitted: a call with
-    new values of the same shapes does not recompile. Differentiable in ``params``, ``u`` and
-    ``x0``: for ``"ode"``, ``autodiff="reverse"`` (``jax.grad``, ``jax.vjp``) or
-    ``"forward"`` (``jax.jacfwd``, ``jax.jvp``), the mode the adaptive pass supports.
-    Raises :class:`SimulationError` if the solver fails or a state becomes non-finite
-    (inside a caller's ``jit``, an ``equinox`` runtime error with the same text).
+    ``plant`` is the model structure (a :class:`~sysid.plants.Plant` or a spec such as
+    ``"flexlink:2"``; default ``"flexjoint"``, n = 4). Leading batch axes of the parameter
+    fields, of ``u`` and of ``x0`` broadcast together; the result has ``x`` of shape
+    (batch..., N, n), the outputs ``y`` (batch..., N, p) and ``u`` broadcast to
+    (batch..., N). The voltage reaching the motor is ``u`` delayed by ``params.delay``
+    samples plus ``params.u0`` (:func:`effective_input`). ``method`` is ``"zoh"`` (exact ZOH
+    of the linear model about the rest state) or ``"ode"`` (the nonlinear model, adaptive
+    Tsit5 with tolerances ``rtol``/``atol``, restarted at each sample, at most
+    ``max_steps`` steps per sample). Jitted: a call with new values of the same shapes does
+    not recompile. Differentiable in ``params``, ``u`` and ``x0``: for ``"ode"``,
+    ``autodiff="reverse"`` (``jax.grad``, ``jax.vjp``) or ``"forward"`` (``jax.jacfwd``,
+    ``jax.jvp``), the mode the adaptive pass supports. Raises :class:`SimulationError` if
+    the solver fails or a state becomes non-finite (inside a caller's ``jit``, an
+    ``equinox`` runtime error with the same text).
     """
+    plant = get_plant(plant)
     if method not in METHODS:
         raise ArgumentError(f"method must be one of {METHODS}, got {method!r}", argument="method")
     if autodiff not in ("reverse", "forward"):
         raise ArgumentError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}",
                             argument="autodiff")
     check_dt(dt)
+    plant.check_params(params)
     u = jnp.asarray(u)
     if u.ndim == 0:
         raise ArgumentError("u must have a time axis: shape (..., N)", argument="u")
@@ -337,15 +377,17 @@ def simulate(
                             f"N >= 1, got shape {u.shape}", argument="u")
     if not jnp.issubdtype(u.dtype, jnp.floating):
         u = u.astype(jnp.result_type(float))
+    size = plant.n_states
     if x0 is None:
-        x0 = np.zeros(4, u.dtype)
+        x0 = np.zeros(size, u.dtype)
     elif not isinstance(x0, jax.Array):
         x0 = np.asarray(x0, u.dtype)
-    if x0.shape[-1:] != (4,):
-        raise ArgumentError(f"x0 must have shape (..., 4), got {x0.shape}", argument="x0")
-    t, x, status = simulate_with_status(params, u, x0=x0, dt=dt, method=method, rtol=rtol,
-                                        atol=atol, max_steps=max_steps,
-                                        coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
+    if x0.shape[-1:] != (size,):
+        raise ArgumentError(f"x0 must have shape (..., {size}) for plant {plant.spec}, got "
+                            f"{x0.shape}", argument="x0")
+    t, x, status = simulate_with_status(
+        params, u, x0=x0, dt=dt, method=method, plant=plant, rtol=rtol, atol=atol,
+        max_steps=max_steps, coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
     if isinstance(status, jax.core.Tracer):  # inside the caller's jit/grad: fail at run time
         x = eqx.error_if(x, status == _NON_FINITE, _failure_message(_NON_FINITE, max_steps))
         x = eqx.error_if(x, status == _SOLVER_FAILED, _failure_message(_SOLVER_FAILED, max_steps))
@@ -353,17 +395,18 @@ def simulate(
         raise SimulationError(_failure_message(int(status), max_steps))
     if u.shape != x.shape[:-1]:
         u = jnp.broadcast_to(u, x.shape[:-1])
-    return Trajectory(t=t, u=u, x=x)
+    return Trajectory(t=t, u=u, x=x, output_matrix=plant.output_matrix(params),
+                      state_names=plant.state_names, output_names=plant.output_names)
 
 
-def simulate_with_status(params, u, *, x0, dt, method="zoh", rtol=1e-7, atol=1e-9,
-                         max_steps=256, coulomb_smoothing=COULOMB_SMOOTHING,
+def simulate_with_status(params, u, *, x0, dt, method="zoh", plant=None, rtol=1e-7,
+                         atol=1e-9, max_steps=256, coulomb_smoothing=COULOMB_SMOOTHING,
                          autodiff="reverse"):
-    """:func:`simulate` without the failure check: ``(t, x, status)``, status 0 when it went
-    well (for callers that handle failures themselves inside their own ``jit``, like the fit).
-    ``u`` and ``x0`` must already be float arrays of one dtype."""
-    return _simulate(params, u, x0, dt, method=method, rtol=rtol, atol=atol,
-                     max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
+    """:func:`simulate` without the checks: ``(t, x, status)``, status 0 when it went
+    well (for callers that handle failures themselves inside their own ``jit``, like the
+    fit). ``u`` and ``x0`` must already be float arrays of one dtype."""
+    return _simulate(params, u, x0, dt, plant=get_plant(plant), method=method, rtol=rtol,
+                     atol=atol, max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
                      autodiff=autodiff)
 
 

@@ -42,7 +42,9 @@ def test_params_is_an_immutable_pytree():
         Q.Ks = 2.0
     changed = Q.replace(Ks=2.0)
     assert changed.Ks == 2.0 and Q.Ks == 1.248497532
-    assert len(jax.tree.leaves(Q)) == len(sysid.PARAM_NAMES) == 15
+    # the 15 fields of §2 plus u0 and gs; delay is static and absent link modes are None
+    assert len(jax.tree.leaves(Q)) == len(sysid.params.REQUIRED_PARAMS) + 2 == 17
+    assert len(jax.tree.leaves(Q.replace(Jl2=1e-4, Ks2=2.0, Bl2=0.0, c2=0.5))) == 21
     with pytest.raises(ParamsError, match="'Kz'"):
         Q.replace(Kz=1.0)
 

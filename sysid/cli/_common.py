@@ -16,8 +16,9 @@ import numpy as np
 import sysid
 
 from .. import data, limits, outputs, signals
-from ..errors import OutputError, ParamsError, SysidError
-from ..params import validate
+from ..errors import ArgumentError, OutputError, ParamsError, SysidError
+from ..params import read_params, validate
+from ..plants import PLANT_SPECS, get_plant
 
 
 class CommandError(SysidError):
@@ -284,13 +285,33 @@ def initial_state(text: str | None) -> np.ndarray | None:
     return np.array(values)
 
 
-def parameters(source: str, overrides: list[str], *, flag: str = "--params"
-               ) -> tuple[sysid.Params, str]:
-    """The ``--params`` (or ``--init``) set with the ``--set`` overrides, and a label."""
+def add_plant_argument(command: argparse.ArgumentParser) -> None:
+    """``--plant``: the model structure (default: the one the parameter file records, else
+    flexjoint)."""
+    command.add_argument("--plant", metavar="|".join(PLANT_SPECS), default=None,
+                         help="model structure: flexjoint (the rotary flexible joint, "
+                         "default) or flexlink:N (N link modes on one hub, MODEL.md §9; needs "
+                         "Jl2, Ks2, Bl2, c2 … in the parameters or --set); default: the plant "
+                         "a params.json written by sysid fit records, else flexjoint")
+
+
+def parameters(source: str, overrides: list[str], *, flag: str = "--params",
+               plant: str | None = None) -> tuple[sysid.Params, str, sysid.plants.Plant]:
+    """The ``--params`` (or ``--init``) set with the ``--set`` overrides, a label, and the
+    plant: ``plant`` (the ``--plant`` value) or the one the file records, else flexjoint;
+    the set must give every parameter the plant reads."""
     try:
-        base = sysid.load_params(source)
+        base, recorded = read_params(source)
     except ParamsError as err:
         raise CommandError(f"{flag}: {err}") from None
+    try:
+        chosen = get_plant(plant if plant is not None else recorded)
+    except ArgumentError as err:
+        where = "--plant" if plant is not None else f"{flag} {source}"
+        raise CommandError(f"{where}: {err}") from None
+    if plant is not None and recorded is not None and get_plant(recorded) != chosen:
+        raise CommandError(f"--plant {plant}: {source} holds parameters of plant {recorded} "
+                           "(leave --plant out to use it)")
     changes: dict[str, float] = {}
     given: dict[str, str] = {}
     for item in overrides:
@@ -303,15 +324,19 @@ def parameters(source: str, overrides: list[str], *, flag: str = "--params"
                 given[name] = text
             except ValueError:
                 raise CommandError(f"--set {name}: value {text!r} is not a number") from None
-    if not changes:
-        return base, source
+    params, label = base, source
+    if changes:
+        try:
+            merged = validate({**base.to_dict(), **changes}, source="--set")
+            params = base.replace(**{name: merged[name] for name in changes})
+        except ParamsError as err:
+            raise CommandError(str(err)) from None
+        label = f"{source} with " + ", ".join(f"{k}={v}" for k, v in given.items())
     try:
-        merged = validate({**base.to_dict(), **changes}, source="--set")
-        params = base.replace(**{name: merged[name] for name in changes})
+        chosen.check_params(params, source=f"{flag} {source}")
     except ParamsError as err:
         raise CommandError(str(err)) from None
-    label = f"{source} with " + ", ".join(f"{k}={v}" for k, v in given.items())
-    return params, label
+    return params, label, chosen
 
 
 def voltage(spec: str, n: int, dt: float, *, args: argparse.Namespace) -> np.ndarray:

@@ -66,7 +66,7 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from .. import analysis
 
-    params, label = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set)
     if not (math.isfinite(args.step) and args.step != 0):
         raise CommandError(f"--step must be a non-zero, finite number of volts, got {args.step:g}")
     if not 0 < args.settle_band < 1:

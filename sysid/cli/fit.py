@@ -72,7 +72,7 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.min_fit) and args.min_fit <= 100):
         raise CommandError(f"--min-fit must be a FIT percentage <= 100, got {args.min_fit:g}")
-    params, label = parameters(args.init, args.set, flag="--init")
+    params, label, plant = parameters(args.init, args.set, flag="--init")
     free = tuple(name.strip() for name in args.free.split(",") if name.strip())
     unknown = [name for name in free if name not in sysid.PARAM_NAMES]
     if unknown or not free:

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.params is not None:
         if args.wn is not None or args.zeta is not None:
             raise CommandError("give either --wn and --zeta, or --params, not both")
-        params, label = parameters(args.params, args.set)
+        params, label, plant = parameters(args.params, args.set)
         try:
             wn, zeta = (float(v) for v in shaping.arm_mode(params))
         except ValueError as err:

@@ -82,7 +82,7 @@ def _input_files(spec: str) -> list[str]:
 def run_simulate(args: argparse.Namespace) -> int:
     n, dt = record_length(args.duration, args.dt, args=args)
     x0 = initial_state(args.x0)
-    params, label = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set)
     targets = file_targets("simulate")
     inputs = _input_files(args.input)
     out = plan_file(targets, args.out, "--out", force=args.force, inputs=inputs)
@@ -99,7 +99,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         def draw(tmp: Path) -> None:
             from ..plots import plot_trajectory  # matplotlib only when a plot is asked for
 
-            trajectory = Trajectory(t=table[:, 0], u=table[:, 1], x=table[:, 2:6])
+            trajectory = Trajectory(t=table[:, 0], u=table[:, 1], x=table[:, 2:6],
+                                    output_matrix=sysid.plants.FLEXJOINT.output_matrix(params))
             plot_trajectory(trajectory, tmp, title=title)
         writers[plot] = draw
     commit_files(targets, writers)
@@ -115,7 +116,7 @@ def run_synth(args: argparse.Namespace) -> int:
     n, dt = record_length(args.duration, args.dt, args=args)
     _check_sensor_options(args, n)
     x0 = initial_state(args.x0)
-    params, label = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set)
     targets = file_targets("synth")
     inputs = _input_files(args.input)
     out = plan_file(targets, args.out, "--out", force=args.force, inputs=inputs)

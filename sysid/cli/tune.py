@@ -89,7 +89,7 @@ def _spreads(text: str) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from .. import shaping
 
-    params, label = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set)
     if not (math.isfinite(args.step_deg) and args.step_deg != 0):
         raise CommandError(f"--step-deg must be a non-zero, finite number of degrees, got "
                            f"{args.step_deg:g}")

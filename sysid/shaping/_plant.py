@@ -7,6 +7,7 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -234,7 +235,7 @@ def residual_arm_vibration(params: Params, shaper: Shaper, command: ArrayLike, *
     amplitude = 2 * np.abs(coordinate * v[1])
 
     def one(i):
-        return Trajectory(t=traj.t, u=traj.u[i], x=traj.x[i])
+        return eqx.tree_at(lambda t: (t.u, t.x), traj, (traj.u[i], traj.x[i]))
 
     return ArmVibration(
         shaped_amplitude=float(amplitude[0]), unshaped_amplitude=float(amplitude[1]),
