@@ -51,7 +51,6 @@ from .errors import SysidError as SysidError
 from .errors import WorkLimitError as WorkLimitError
 from .identify import DEFAULT_FREE as DEFAULT_FREE
 from .identify import Comparison as Comparison
-from .identify import FitProgress as FitProgress
 from .identify import FitResult as FitResult
 from .identify import Identifiability as Identifiability
 from .identify import compare as compare
@@ -88,6 +87,7 @@ from .plants import FLEXJOINT as FLEXJOINT
 from .plants import FlexLink as FlexLink
 from .plants import Plant as Plant
 from .plants import get_plant as get_plant
+from .progress import Progress as Progress
 from .shaping import Shaper as Shaper
 from .shaping import ShaperDesign as ShaperDesign
 from .simulate import Trajectory as Trajectory

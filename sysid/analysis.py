@@ -23,8 +23,9 @@ from jax.typing import ArrayLike
 from ._checks import concrete_reals, first_bad
 from .errors import ArgumentError
 from .limits import MAX_STATE_SAMPLES, check_work
-from .model import OUTPUT_NAMES, STATE_NAMES, LinearModel, linear_model, modes
+from .model import OUTPUT_NAMES, LinearModel, linear_model, modes
 from .params import Params
+from .plants import Plant, get_plant
 from .simulate import Trajectory, check_dt, simulate, zoh_matrices
 
 # --- step metrics ----------------------------------------------------------------------------
@@ -171,8 +172,9 @@ def step_metrics(
 class StepResponse(NamedTuple):
     """The open-loop response to a voltage step and its metrics per output.
 
-    ``trajectory`` is the simulated record; ``metrics`` maps ``"theta"``, ``"alpha"`` and
-    ``"tip"`` to :class:`StepMetrics`; ``volts`` and ``method`` say what was simulated.
+    ``trajectory`` is the simulated record; ``metrics`` maps each of the plant's outputs
+    (``"theta"``, ``"alpha"``, ``"tip"`` for the link plants) to :class:`StepMetrics`;
+    ``volts`` and ``method`` say what was simulated.
     """
 
     trajectory: Trajectory
@@ -181,9 +183,11 @@ class StepResponse(NamedTuple):
     method: str
 
 
-def default_duration(params: Params, *, gravity: bool = True) -> float:
-    """A record length [s] long enough for the slowest non-zero pole to die out (1–20 s)."""
-    poles = np.asarray(modes(params, gravity=gravity).poles)
+def default_duration(params: Params, *, gravity: bool = True,
+                     plant: str | Plant | None = None) -> float:
+    """A record length [s] long enough for the slowest non-zero pole of ``plant`` (default
+    ``flexjoint``) to die out: 8 time constants, clipped to 1–20 s."""
+    poles = np.asarray(modes(params, gravity=gravity, plant=plant).poles)
     decay = np.abs(poles.real[np.abs(poles) > 1e-9])
     slowest = float(decay.min()) if decay.size else 1.0
     return float(min(20.0, max(1.0, 8.0 / slowest)))
@@ -214,44 +218,63 @@ def step_response(
     method: str = "zoh",
     settle_band: float = 0.02,
     max_samples: float = MAX_STATE_SAMPLES,
+    plant: str | Plant | None = None,
 ) -> StepResponse:
-    """Simulate a ``volts`` [V] step from the hanging rest and measure θ, α and tip.
+    """Simulate a ``volts`` [V] step from the rest state of ``plant`` (default ``flexjoint``:
+    the hanging rest) and measure each of its outputs (θ, α and tip for the link plants).
 
     ``duration`` [s] defaults to :func:`default_duration`; ``dt`` [s] is the sample time;
     ``method`` is ``"zoh"`` (linear model) or ``"ode"`` (nonlinear). Unbatched parameters.
-    A record of more than ``max_samples`` state samples (4 per time sample) is refused
+    A record of more than ``max_samples`` state samples (n per time sample) is refused
     (:class:`~sysid.WorkLimitError`) before anything is allocated.
     """
     if not math.isfinite(volts) or volts == 0:
         raise ArgumentError(f"volts must be a non-zero number, got {volts}", argument="volts")
-    duration = default_duration(params) if duration is None else duration
-    n = _record_length(duration, dt, samples_per_step=4, max_samples=max_samples,
+    plant = get_plant(plant)
+    duration = default_duration(params, plant=plant) if duration is None else duration
+    n = _record_length(duration, dt, samples_per_step=plant.n_states, max_samples=max_samples,
                        what="a step response")
     u = np.full(n, float(volts))
-    traj = simulate(params, u, dt=dt, method=method)
+    traj = simulate(params, u, dt=dt, method=method, plant=plant)
     t = np.asarray(traj.t)
-    signals = {"theta": traj.theta, "alpha": traj.alpha, "tip": traj.tip}
-    metrics = {name: step_metrics(t, np.asarray(y), settle_band=settle_band)
-               for name, y in signals.items()}
+    y = np.asarray(traj.y)
+    metrics = {name: step_metrics(t, y[:, k], settle_band=settle_band)
+               for k, name in enumerate(traj.output_names)}
     return StepResponse(traj, metrics, float(volts), method)
 
 
 # --- exact frequency response ----------------------------------------------------------------
 
 
-def _state_space(system: Params | LinearModel, gravity: bool) -> LinearModel:
+def _state_space(system: Params | LinearModel, gravity: bool,
+                 plant: str | Plant | None = None) -> LinearModel:
+    """The linear model of ``system``: itself, or the ``plant``'s linear model of a Params
+    (``plant`` only with Params)."""
     if isinstance(system, LinearModel):
+        if plant is not None:
+            raise ArgumentError("plant= applies to Params; a LinearModel carries its own "
+                                "structure", argument="plant")
         return system
     if isinstance(system, Params):
-        return linear_model(system, gravity=gravity)
+        return linear_model(system, gravity=gravity, plant=plant)
     raise TypeError(f"system must be Params or LinearModel, got {type(system).__name__}")
+
+
+def _output_names(lin: LinearModel) -> tuple[str, ...]:
+    """The names of the rows of C: the LinearModel's ``output_names``, or ``y0``, ``y1`` …
+    for a model built by hand whose (default) names do not match the rows of its C."""
+    rows = jnp.shape(lin.C)[-2]
+    if len(lin.output_names) == rows:
+        return tuple(lin.output_names)
+    return tuple(f"y{i}" for i in range(rows))
 
 
 class FrequencyResponse(eqx.Module):
     """A frequency response G(jω) from the voltage to the outputs.
 
     ``omega`` (F,) rad/s; ``response`` (..., F, p) complex, output per column in
-    ``outputs`` (by default θ, α, tip: rad/V); ``dt`` is None for the continuous model or
+    ``outputs`` (the LinearModel's ``output_names``; θ, α, tip in rad/V for the link
+    plants); ``dt`` is None for the continuous model or
     the sample time of the ZOH-sampled one.
     """
 
@@ -282,11 +305,14 @@ def frequency_response(
     *,
     gravity: bool = True,
     dt: float | None = None,
+    plant: str | Plant | None = None,
 ) -> FrequencyResponse:
-    """Exact frequency response C (jωI − A)⁻¹ B + D at ``omega`` (F,) rad/s, ω >= 0.
+    """Exact frequency response C (jωI − A)⁻¹ B + D at ``omega`` (F,) rad/s, ω >= 0, one
+    column per output (``outputs``: the LinearModel's ``output_names``).
 
-    ``system`` is a :class:`~sysid.params.Params` (its :func:`~sysid.model.linear_model`
-    with ``gravity``) or any :class:`~sysid.model.LinearModel` (batched A and B allowed).
+    ``system`` is a :class:`~sysid.params.Params` (the :func:`~sysid.model.linear_model` of
+    ``plant``, default ``flexjoint``, with ``gravity``) or any
+    :class:`~sysid.model.LinearModel` (batched A and B allowed; ``plant`` not given).
     With ``dt`` it is the response of the ZOH-sampled system, Cd (e^{jω dt} I − Ad)⁻¹ Bd,
     which is what a log sampled at ``dt`` measures (up to ω < π/dt). Jit/grad-compatible.
     A concrete ``omega`` with a NaN, infinite or negative entry, or a concrete ``dt`` that
@@ -295,7 +321,8 @@ def frequency_response(
     _check_omega(omega)
     if dt is not None:
         check_dt(dt)
-    lin = _state_space(system, gravity)
+    lin = _state_space(system, gravity, plant)
+    outputs = _output_names(lin)
     A, B = jnp.asarray(lin.A), jnp.asarray(lin.B)
     C, D = jnp.asarray(lin.C), jnp.asarray(lin.D)
     omega = jnp.asarray(omega, dtype=A.dtype)
@@ -311,8 +338,6 @@ def frequency_response(
     M = s[:, None, None] * eye - A[..., None, :, :]
     X = jnp.linalg.solve(M, jnp.broadcast_to(B[..., None, :, :], M.shape[:-1] + B.shape[-1:]))
     G = C @ X + D
-    outputs = OUTPUT_NAMES if C.shape[-2] == len(OUTPUT_NAMES) else tuple(
-        f"y{i}" for i in range(C.shape[-2]))
     return FrequencyResponse(omega=omega, response=G[..., 0], outputs=outputs, dt=dt)
 
 
@@ -333,21 +358,23 @@ def _check_omega(omega) -> None:
                             f"{found[0]!r}{found[1]}", argument="omega")
 
 
-def zeros(system: Params | LinearModel, *, gravity: bool = True) -> dict[str, np.ndarray]:
-    """Finite zeros [1/s] of each output's transfer function from the voltage.
+def zeros(system: Params | LinearModel, *, gravity: bool = True,
+          plant: str | Plant | None = None) -> dict[str, np.ndarray]:
+    """Finite zeros [1/s] of each output's transfer function from the voltage (``system``
+    and ``plant`` as in :func:`frequency_response`).
 
     The roots of each numerator polynomial (from ``scipy.signal.ss2tf``) after dropping
     leading coefficients that are round-off, judged with s scaled by the largest pole
     magnitude (a zero beyond ~1e9 times that is dropped). Unbatched; a dict output name →
     complex array, sorted by imaginary part.
     """
-    lin = _state_space(system, gravity)
+    lin = _state_space(system, gravity, plant)
+    names = _output_names(lin)
     A, B = np.asarray(lin.A, float), np.asarray(lin.B, float)
     C, D = np.asarray(lin.C, float), np.asarray(lin.D, float)
     if A.ndim != 2:
         raise ArgumentError("zeros needs an unbatched system", argument="system")
     scale = max(1.0, float(np.max(np.abs(np.linalg.eigvals(A)))))
-    names = OUTPUT_NAMES if C.shape[0] == len(OUTPUT_NAMES) else [f"y{i}" for i in range(len(C))]
     result = {}
     for name, c, d in zip(names, C, D, strict=True):
         num, _ = scipy.signal.ss2tf(A, B, c[None, :], d[None, :])
@@ -380,17 +407,22 @@ def resonances(
     gravity: bool = True,
     band_hz: tuple[float, float] = (0.05, 200.0),
     points: int = 4000,
+    plant: str | Plant | None = None,
 ) -> dict[str, Resonances]:
-    """Resonance and anti-resonance frequencies and gains of each output over ``band_hz``.
+    """Resonance and anti-resonance frequencies [Hz] and gains of each output over
+    ``band_hz``, a dict output name (the LinearModel's ``output_names``) → :class:`Resonances`.
 
     Local extrema of |G(j2πf)| on a log grid of ``points`` frequencies, each refined by a
-    bounded scalar search between its neighbours (relative accuracy ~1e-9). Unbatched.
+    bounded scalar search between its neighbours (relative accuracy ~1e-9). Unbatched;
+    ``system`` and ``plant`` as in :func:`frequency_response` (a ``flexlink:N`` α channel
+    has a resonance near each of its N pole pairs).
     """
     lo, hi = band_hz
     if not 0 < lo < hi:
         raise ArgumentError(f"band_hz must be (low, high) with 0 < low < high, got {band_hz}",
                             argument="band_hz")
-    lin = _state_space(system, gravity)
+    lin = _state_space(system, gravity, plant)
+    names = _output_names(lin)
     f = np.geomspace(lo, hi, points)
     G = np.abs(np.asarray(frequency_response(lin, 2 * np.pi * f).response))
     if G.ndim != 2:
@@ -404,7 +436,6 @@ def resonances(
         return float(abs((C[row] @ x + D[row])[0]))
 
     out = {}
-    names = OUTPUT_NAMES if C.shape[0] == len(OUTPUT_NAMES) else [f"y{i}" for i in range(len(C))]
     for row, name in enumerate(names):
         g = G[:, row]
         found = {}
@@ -425,8 +456,11 @@ def resonances(
     return out
 
 
-def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float | None = None):
-    """The model as a python-control ``StateSpace`` (input ``V``, outputs θ, α, tip).
+def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float | None = None,
+               plant: str | Plant | None = None):
+    """The model as a python-control ``StateSpace`` (input ``V``; outputs and states named by
+    the LinearModel: θ, α, tip and the plant's states for the link plants; ``system`` and
+    ``plant`` as in :func:`frequency_response`).
 
     With ``dt`` the exact ZOH-sampled system (sample time ``dt``). Needs the optional
     ``control`` package (``pip install control``); imported only here.
@@ -435,15 +469,15 @@ def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float 
         import control
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("to_control needs python-control: pip install control") from exc
-    lin = _state_space(system, gravity)
+    lin = _state_space(system, gravity, plant)
+    outputs = list(_output_names(lin))
     A, B = jnp.asarray(lin.A), jnp.asarray(lin.B)
     if A.ndim != 2:
         raise ArgumentError("to_control needs an unbatched system", argument="system")
+    states = list(lin.state_names) if len(lin.state_names) == A.shape[0] else None
     if dt is not None:
         A, B = zoh_matrices(A, B, dt)
     C = np.asarray(lin.C, float)
-    outputs = list(OUTPUT_NAMES) if C.shape[0] == len(OUTPUT_NAMES) else None
-    states = list(STATE_NAMES) if A.shape[0] == len(STATE_NAMES) else None
     return control.ss(np.asarray(A, float), np.asarray(B, float), C, np.asarray(lin.D, float),
                       *([] if dt is None else [dt]), inputs=["V"], outputs=outputs,
                       states=states)
@@ -455,10 +489,10 @@ def to_control(system: Params | LinearModel, *, gravity: bool = True, dt: float 
 class EmpiricalFrequencyResponse(NamedTuple):
     """Welch/H1 estimate of the voltage → output frequency responses of a log.
 
-    ``frequency_hz`` (F,) (DC dropped); ``response`` (F, 3) complex, H1 = S_uy/S_uu for θ,
-    α and tip (rad/V); ``coherence`` (F, 3) in [0, 1] — where it is near 1 the output is
-    linear in the input and noise-free; ``segment_length`` samples per Welch segment and
-    ``segments`` how many were averaged.
+    ``frequency_hz`` (F,) (DC dropped); ``response`` (F, p) complex, H1 = S_uy/S_uu for each
+    output in ``outputs`` (θ, α and tip, rad/V, for a log); ``coherence`` (F, p) in [0, 1] —
+    where it is near 1 the output is linear in the input and noise-free; ``segment_length``
+    samples per Welch segment and ``segments`` how many were averaged.
     """
 
     frequency_hz: np.ndarray
@@ -479,17 +513,24 @@ def empirical_frequency_response(
 ) -> EmpiricalFrequencyResponse:
     """H1 frequency-response estimate with coherence from a log or simulated record.
 
-    ``record`` has ``u``, ``theta`` and ``alpha`` (N,) and a sample time ``dt`` (an
-    :class:`~sysid.data.Experiment`) or ``t`` (a :class:`~sysid.simulate.Trajectory`).
-    Welch averaging over segments of ``segment_length`` samples (default N/4, so 7 segments
-    at 50 % ``overlap``) with a ``window`` and a per-segment ``detrend`` (linear by default,
-    which removes the hub's drift). Compare it with :func:`frequency_response` at the same
-    ``dt``: the log sees the ZOH-sampled plant.
+    ``record`` is an :class:`~sysid.data.Experiment` (``u``, ``theta``, ``alpha`` (N,) and
+    ``dt``: the outputs θ, α and the tip θ + α) or an unbatched
+    :class:`~sysid.simulate.Trajectory` (``u`` (N,), ``t``: every output of its plant, named
+    by its ``output_names``). Welch averaging over segments of ``segment_length`` samples
+    (default N/4, so 7 segments at 50 % ``overlap``) with a ``window`` and a per-segment
+    ``detrend`` (linear by default, which removes the hub's drift). Compare it with
+    :func:`frequency_response` at the same ``dt``: the log sees the ZOH-sampled plant.
     """
     u = np.asarray(record.u, dtype=float)
-    theta = np.asarray(record.theta, dtype=float)
-    alpha = np.asarray(record.alpha, dtype=float)
-    if u.ndim != 1 or theta.shape != u.shape or alpha.shape != u.shape:
+    if isinstance(record, Trajectory):
+        names = tuple(record.output_names)
+        ys = np.moveaxis(np.asarray(record.y, dtype=float), -1, 0)
+    else:
+        names = OUTPUT_NAMES
+        theta = np.asarray(record.theta, dtype=float)
+        alpha = np.asarray(record.alpha, dtype=float)
+        ys = np.stack([theta, alpha, theta + alpha]) if theta.shape == alpha.shape else None
+    if u.ndim != 1 or ys is None or ys.shape[1:] != u.shape:
         raise ArgumentError("record must hold one unbatched record: u, theta, alpha of shape "
                             "(N,)", argument="record")
     dt = getattr(record, "dt", None)
@@ -510,7 +551,6 @@ def empirical_frequency_response(
     options = dict(fs=1.0 / dt, window=window, nperseg=nperseg, noverlap=noverlap,
                    detrend=detrend)
     f, s_uu = scipy.signal.welch(u, **options)
-    ys = np.stack([theta, alpha, theta + alpha])
     _, s_uy = scipy.signal.csd(u[None, :], ys, **options)
     _, s_yy = scipy.signal.welch(ys, **options)
     h1 = (s_uy / s_uu).T
@@ -519,8 +559,8 @@ def empirical_frequency_response(
     coherence = np.clip(np.nan_to_num(coherence), 0.0, 1.0)
     keep = f > 0
     segments = 1 + (n - nperseg) // (nperseg - noverlap)
-    return EmpiricalFrequencyResponse(f[keep], h1[keep], coherence[keep], OUTPUT_NAMES,
-                                      nperseg, segments)
+    return EmpiricalFrequencyResponse(f[keep], h1[keep], coherence[keep], names, nperseg,
+                                      segments)
 
 
 # --- the vertical arm's nonlinearity ---------------------------------------------------------
@@ -531,8 +571,9 @@ class NonlinearDeparture(NamedTuple):
 
     ``kind`` is ``"swing"`` (free swing from rest with the arm raised by the amplitude, in
     rad, zero voltage) or ``"step"`` (a voltage step of the amplitude, in V, from the
-    hanging rest). ``relative_error`` (A, 3) is ‖y_nonlinear − y_linear‖/‖y_linear‖ over
-    the record for θ, α and tip; ``linear`` and ``nonlinear`` are the batched trajectories.
+    hanging rest). ``relative_error`` (A, p) is ‖y_nonlinear − y_linear‖/‖y_linear‖ over
+    the record for each output in ``outputs`` (θ, α and tip for the link plants);
+    ``linear`` and ``nonlinear`` are the batched trajectories.
     """
 
     kind: str
@@ -540,11 +581,15 @@ class NonlinearDeparture(NamedTuple):
     relative_error: np.ndarray
     linear: Trajectory
     nonlinear: Trajectory
+    outputs: tuple[str, ...] = OUTPUT_NAMES
 
     def linear_range(self, tolerance: float = 0.05, *, output: str = "tip") -> float:
         """The amplitude where ``output``'s relative error first reaches ``tolerance``
         (interpolated; inf when it stays below over the amplitudes given)."""
-        err = self.relative_error[:, OUTPUT_NAMES.index(output)]
+        if output not in self.outputs:
+            raise ArgumentError(f"output must be one of {self.outputs}, got {output!r}",
+                                argument="output")
+        err = self.relative_error[:, self.outputs.index(output)]
         above = np.flatnonzero(err >= tolerance)
         if above.size == 0:
             return math.inf
@@ -563,15 +608,19 @@ def nonlinear_departure(
     duration: float = 3.0,
     dt: float = 0.002,
     max_samples: float = MAX_STATE_SAMPLES,
+    plant: str | Plant | None = None,
 ) -> NonlinearDeparture:
-    """Measure the nonlinear model's departure from the hanging-rest linearisation.
+    """Measure the nonlinear model's departure from the hanging-rest linearisation of
+    ``plant`` (default ``flexjoint``).
 
     Both models are simulated over ``duration`` s from the same start for each of the
     ``amplitudes`` (A,) (rad for ``kind="swing"``, V for ``"step"``), as one batch each.
+    A swing starts with the first state that is neither the hub angle nor its rate (the
+    deflection α, α₁ for ``flexlink:N``) displaced by the amplitude.
     For a vertical arm the error grows as the amplitude squared at first (sin x ≈ x − x³/6)
     and without bound as a step approaches the critical voltage; with g = 0 and no Coulomb
     friction it is zero. ``duration`` and ``dt`` are in s; more than ``max_samples`` state
-    samples per model (A × N × 4) are refused (:class:`~sysid.WorkLimitError`).
+    samples per model (A × N × n) are refused (:class:`~sysid.WorkLimitError`).
     """
     a = np.asarray(amplitudes, dtype=float)
     if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)) or np.any(a == 0):
@@ -579,22 +628,23 @@ def nonlinear_departure(
                             "values", argument="amplitudes")
     if kind not in ("swing", "step"):
         raise ArgumentError(f"kind must be 'swing' or 'step', got {kind!r}", argument="kind")
-    n = _record_length(duration, dt, samples_per_step=4 * a.size, max_samples=max_samples,
+    plant = get_plant(plant)
+    size = plant.n_states
+    n = _record_length(duration, dt, samples_per_step=size * a.size, max_samples=max_samples,
                        what=f"{a.size} records")
-    x0 = np.zeros((a.size, 4))
+    x0 = np.zeros((a.size, size))
     u = np.zeros((a.size, n))
     if kind == "swing":
-        x0[:, 1] = a
+        deflection = [i for i in range(size) if i not in (plant.hub_position, plant.hub_rate)]
+        if not deflection:
+            raise ArgumentError(f"plant {plant.spec} has no state besides the hub's to swing",
+                                argument="kind")
+        x0[:, deflection[0]] = a
     else:
         u[:] = a[:, None]
-    lin = simulate(params, u, dt=dt, x0=x0, method="zoh")
-    nl = simulate(params, u, dt=dt, x0=x0, method="ode")
-
-    def outputs(traj):
-        x = np.asarray(traj.x)
-        return np.stack([x[..., 0], x[..., 1], x[..., 0] + x[..., 1]], -1)
-
-    y_lin, y_nl = outputs(lin), outputs(nl)
+    lin = simulate(params, u, dt=dt, x0=x0, method="zoh", plant=plant)
+    nl = simulate(params, u, dt=dt, x0=x0, method="ode", plant=plant)
+    y_lin, y_nl = np.asarray(lin.y), np.asarray(nl.y)
     with np.errstate(invalid="ignore", divide="ignore"):
         error = np.linalg.norm(y_nl - y_lin, axis=1) / np.linalg.norm(y_lin, axis=1)
-    return NonlinearDeparture(kind, a, error, lin, nl)
+    return NonlinearDeparture(kind, a, error, lin, nl, tuple(lin.output_names))

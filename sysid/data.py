@@ -553,22 +553,24 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
 
 def synthesize(params: Params, commanded: np.ndarray, *, dt: float,
                x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
-               quantize: int | None = None, saturate: float | None = None, delay: int = 0,
-               seed: int = 0) -> Experiment:
-    """The log a DAQ would record when ``commanded`` (N,) [V] drives the plant.
+               quantize: int | None = None, saturate: float | None = None, seed: int = 0,
+               plant=None) -> Experiment:
+    """The log a DAQ would record when ``commanded`` (N,) [V] drives ``plant`` (default
+    ``flexjoint``; a :class:`~sysid.plants.Plant` or spec whose measured channels are θ and
+    α).
 
     The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
-    plant sees it ``delay`` samples late (zeros first); N(0, ``noise``²) rad noise from
-    ``numpy.random.default_rng(seed)`` is added to θ and α (θ's N draws, then α's), which are
-    then rounded to the nearest of ``quantize`` counts per revolution. Raises
-    :class:`~sysid.SimulationError` if the simulation fails.
+    plant sees it ``params.delay`` samples late (zeros first) and offset by ``params.u0``;
+    N(0, ``noise``²) rad noise from ``numpy.random.default_rng(seed)`` is added to θ and α
+    (θ's N draws, then α's; α as the gauge reads it), which are then rounded to the nearest
+    of ``quantize`` counts per revolution. Raises :class:`~sysid.SimulationError` if the
+    simulation fails.
     """
     u = np.asarray(commanded, dtype=float)
     if saturate is not None:
         u = np.clip(u, -saturate, saturate)
-    seen = np.concatenate([np.zeros(delay), u[:u.shape[0] - delay]]) if delay else u
-    x = np.asarray(simulate(params, seen, dt=dt, x0=x0, method=method).x)
-    angles = x[:, :2].T.copy()  # (2, N): theta, alpha
+    traj = simulate(params, u, dt=dt, x0=x0, method=method, plant=plant)
+    angles = np.stack([np.asarray(traj.theta), np.asarray(traj.alpha)])  # (2, N)
     if noise > 0:
         angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
     if quantize is not None:

@@ -12,6 +12,7 @@ This is an edge module (files, figures, progress lines), not part of the core AP
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -22,6 +23,7 @@ import numpy as np
 
 from . import analysis, control, data, identify, shaping
 from .params import load_params
+from .progress import Progress
 
 START_FACTORS = {"Ks": 0.7, "Jl": 1.5, "Km": 1.3, "Kt": 0.8}
 """How far from the truth the fit starts (multiples of the log's true values)."""
@@ -39,12 +41,24 @@ def _fmt(value: float, digits: int = 4) -> str:
 
 def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
         check_name: str = "quanser2010_chirp.csv",
-        progress: Callable[[str], None] = print, label: str | None = None) -> dict:
+        progress: Callable[[Progress], None] | None = None, label: str | None = None) -> dict:
     """Run the demonstration and write its files into the (new or empty) folder ``out``
     (called ``label`` in the progress lines).
 
-    Returns the numbers written to ``result.json``. ``progress`` gets one line per stage.
+    Returns the numbers written to ``result.json``. ``progress`` gets a
+    :class:`~sysid.progress.Progress` (task ``"demo"``, stage ``"1/5"`` … ``"5/5"``, the
+    line to show as ``message``) as each stage starts and ends; by default the message is
+    printed.
     """
+    lines = itertools.count(1)
+
+    def report(stage: str, text: str) -> None:
+        update = Progress("demo", stage, next(lines), message=text)
+        if progress is None:
+            print(update.message, flush=True)
+        else:
+            progress(update)
+
     started = time.perf_counter()
     out = Path(out)
     log = data.load_experiment(data.shipped_log(log_name))
@@ -54,14 +68,14 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
     start = nominal.replace(**{k: f * truth.get(k, getattr(nominal, k))
                                for k, f in START_FACTORS.items()})
 
-    progress(f"[1/5] fitting Ks, Jl, Km, Kt to {log_name} ({log.n} samples) from a start "
+    report("1/5", f"[1/5] fitting Ks, Jl, Km, Kt to {log_name} ({log.n} samples) from a start "
              "30-50 % off ...")
     tick = time.perf_counter()
     fit = identify.fit(log, start, free=tuple(START_FACTORS))
     fit_seconds = time.perf_counter() - tick
     validation = identify.compare(check, fit.params)
     fitted = fit.params
-    progress(f"      converged in {fit.iterations} iterations, {fit_seconds:.1f} s; FIT θ "
+    report("1/5", f"      converged in {fit.iterations} iterations, {fit_seconds:.1f} s; FIT θ "
              f"{fit.fit_percent[0]['theta']:.1f} %, α {fit.fit_percent[0]['alpha']:.1f} %; "
              f"unseen {check_name}: θ {validation.fit_percent[0]['theta']:.1f} %, "
              f"α {validation.fit_percent[0]['alpha']:.1f} %")
@@ -73,7 +87,7 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
     wn, zeta = (float(v) for v in shaping.arm_mode(fitted))
     period = shaping.damped_period(wn, zeta)
 
-    progress(f"[2/5] shaping the open-loop move: arm mode {wn / (2 * math.pi):.3f} Hz, "
+    report("2/5", f"[2/5] shaping the open-loop move: arm mode {wn / (2 * math.pi):.3f} Hz, "
              f"ζ = {zeta:.3f}; robust design over the {wn_grid.size} grid modes "
              f"({wn_grid.min() / (2 * math.pi):.2f}-{wn_grid.max() / (2 * math.pi):.2f} Hz) ...")
     robust_design = shaping.robust(wn_grid, zeta_grid, max_duration=period, dt=DT)
@@ -100,19 +114,19 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
     step = math.radians(STEP_DEG)
     k_lqr = control.lqr(fitted)
     loop_wn, loop_zeta = control.loop_mode(fitted, k_lqr)
-    progress(f"[3/5] tuning K with a co-designed reference shaper for the worst of "
+    report("3/5", f"[3/5] tuning K with a co-designed reference shaper for the worst of "
              f"{wn_grid.size} plants (Ks, Jl × 0.8/1/1.2), {STEP_DEG:g}° step, {DT * 1e3:g} ms, "
              "±10 V ...")
     tick = time.perf_counter()
     tuned = control.tune(fitted, samples=grid, step=step, dt=DT, max_overshoot_pct=2.5,
                          shaper=shaping.zv(loop_wn, loop_zeta), co_design=True)
     tune_seconds = time.perf_counter() - tick
-    progress(f"      worst case {tuned.worst_case.tip_settling_s:.3f} s settling, "
+    report("3/5", f"      worst case {tuned.worst_case.tip_settling_s:.3f} s settling, "
              f"{tuned.worst_case.tip_overshoot_pct:.2f} % overshoot, "
              f"{tuned.worst_case.max_alpha_deg:.2f}°, in {tune_seconds:.1f} s")
 
-    progress("[4/5] comparing with LQR and LQR + ZV, and verifying on the nonlinear plant with "
-             "the rig's 50 Hz dirty derivative ...")
+    report("4/5", "[4/5] comparing with LQR and LQR + ZV, and verifying on the nonlinear "
+             "plant with the rig's 50 Hz dirty derivative ...")
     horizon = 1.5
     reference = {"LQR": control.step_reference(step, horizon, DT),
                  "LQR + ZV": control.step_reference(step, horizon, DT,
@@ -134,7 +148,7 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
                         "worst_case": worst.worst().to_dict(),
                         "nonlinear_filtered": control.loop_metrics(check_loop).to_dict()}
 
-    progress(f"[5/5] writing figures and the report to {label or out}/ ...")
+    report("5/5", f"[5/5] writing figures and the report to {label or out}/ ...")
     from .plots import plot_bode, plot_closed_loop, plot_fit, plot_shaper, plot_trajectory
 
     measured = analysis.empirical_frequency_response(log, segment_length=1024)

@@ -17,6 +17,7 @@ from .errors import ArgumentError
 from .limits import MAX_STATE_SAMPLES, check_work
 from .model import modes
 from .params import Params, out_of_range
+from .plants import Plant, get_plant
 
 if TYPE_CHECKING:
     from .identify import FitResult
@@ -39,27 +40,30 @@ MIN_PERIODS = 2.0
 
 def check_records(experiments: Any, init: Params, *, free: Sequence[str],
                   segment_duration: float | None = None, estimate_x0: bool = True,
-                  max_samples: float = MAX_STATE_SAMPLES) -> None:
+                  max_samples: float = MAX_STATE_SAMPLES,
+                  plant: str | Plant | None = None) -> None:
     """Refuse, before any work, records too short to determine the unknowns.
 
-    The unknowns are the free parameters and, per record, 4 states for each segment
-    (``segment_duration``, or one segment) when ``estimate_x0``. The records together must
-    have :data:`SAMPLES_PER_UNKNOWN` samples per unknown, and the Jacobian (2 channels ×
-    samples × unknowns) must stay within ``max_samples``. Raises
+    The unknowns are the free parameters and, per record, the plant's n states for each
+    segment (``segment_duration``, or one segment) when ``estimate_x0``. The records
+    together must have :data:`SAMPLES_PER_UNKNOWN` samples per unknown, and the Jacobian
+    (measured channels × samples × unknowns) must stay within ``max_samples``. Raises
     :class:`~sysid.ArgumentError`. (Whether each record spans enough of the arm's
     oscillation is judged on the fitted model: see :func:`suspect_reasons`.)
     """
+    plant = get_plant(plant)
+    size, channels = plant.n_states, len(plant.measured)
     records = _as_list(experiments)
     lengths = [int(np.asarray(r.u).shape[0]) for r in records]
     unknowns = len(tuple(free))
     for r, n in zip(records, lengths, strict=True):
         segments = 1 if segment_duration is None else max(
             1, math.ceil(n / max(2, int(round(segment_duration / float(r.dt))))))
-        unknowns += 4 * segments if estimate_x0 else 4 * (segments - 1)
+        unknowns += size * segments if estimate_x0 else size * (segments - 1)
     total = sum(lengths)
-    check_work(2.0 * total * unknowns, what=f"the Jacobian of {total} samples × {unknowns} "
-               "unknowns", argument="the records or --segment", limit=max_samples,
-               unit="entries")
+    check_work(float(channels) * total * unknowns,
+               what=f"the Jacobian of {total} samples × {unknowns} unknowns",
+               argument="the records or --segment", limit=max_samples, unit="entries")
     if total < SAMPLES_PER_UNKNOWN * unknowns:
         raise ArgumentError(
             f"the records have {total} samples for {unknowns} unknowns ({len(tuple(free))} "
@@ -68,9 +72,11 @@ def check_records(experiments: Any, init: Params, *, free: Sequence[str],
 
 
 def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
-                    min_fit_percent: float = SUSPECT_FIT_PERCENT) -> tuple[str, ...]:
+                    min_fit_percent: float = SUSPECT_FIT_PERCENT,
+                    plant: str | Plant | None = None) -> tuple[str, ...]:
     """Why ``result`` should not be trusted (empty when nothing is wrong): see
-    :class:`FitResult`."""
+    :class:`FitResult`. The periods counted are those of the plant's slowest oscillatory
+    pole pair (the arm mode)."""
     reasons = []
     for i, fits in enumerate(result.fit_percent):
         for channel, value in fits.items():
@@ -78,7 +84,8 @@ def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
                 where = f" on record {i + 1}" if len(result.fit_percent) > 1 else ""
                 reasons.append(f"FIT of {channel} is {value:.1f} %{where}, below "
                                f"{min_fit_percent:g} %")
-    frequency = float(modes(result.params).oscillatory_hz)
+    pairs = modes(result.params, plant=plant).pair_hz
+    frequency = float(pairs[0]) if pairs.size else math.nan
     for i, record in enumerate(_as_list(experiments)):
         periods = np.asarray(record.u).shape[0] * float(record.dt) * frequency
         if math.isfinite(periods) and periods < MIN_PERIODS:
@@ -97,4 +104,6 @@ def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
 
 
 def _as_list(experiments: Any) -> list:
-    return list(experiments) if isinstance(experiments, Sequence) else [experiments]
+    if hasattr(experiments, "u") or not isinstance(experiments, Sequence):
+        return [experiments]
+    return list(experiments)

@@ -1,14 +1,16 @@
-r"""The rotary flexible joint: Lagrange vector field, energy, linearisation, modes (MODEL.md §2–3).
+r"""The model's physics as functions of a parameter set: vector field, energy, linearisation,
+modes, static equilibrium (MODEL.md §2–3, §9).
 
-State ``x = [θ, α, θ̇, α̇]`` (rad, rad, rad/s, rad/s): hub angle θ, arm deflection α relative
-to the hub; the tip angle is θ + α. Input: motor voltage V. With τ = bV·V − Bemf·θ̇ the motor
-torque on the load shaft,
+The equations themselves live in the plants (:mod:`sysid.plants`); the functions here take
+``plant=`` (default ``flexjoint``, state ``x = [θ, α, θ̇, α̇]`` in rad and rad/s; the tip
+angle is θ + α). For the flexible joint, with τ = bV·V − Bemf·θ̇ the motor torque on the
+load shaft,
 
     θ̈       = ( Ks α + Bl α̇ − Beq θ̇ − Tc·tanh(θ̇/ε) + τ ) / Jh
     θ̈ + α̈  = ( −Ks α − Bl α̇ − m g h sin(θ + α) ) / Jl
 
 All functions are pure and broadcast over leading batch axes of the parameter fields and of
-``x``/``u``; they are jit-, vmap- and grad-compatible.
+``x``/``u``; they are jit-, vmap- and grad-compatible, except :func:`modes` (numpy).
 """
 
 from __future__ import annotations

@@ -20,24 +20,26 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
     """Write a PNG of an unbatched trajectory to ``path``.
 
     Three panels over t [s]: the held voltage u [V]; hub angle θ and tip angle θ + α [deg];
-    deflection α [deg]. ``traj`` must have ``t`` (N,), ``u`` (N,) and ``x`` (N, 4). The file is
-    written as PNG whatever the name's extension.
+    deflection α as its gauge reads it [deg]. ``traj`` must be unbatched: ``t`` (N,), ``u``
+    (N,) and ``x`` (N, n) of a plant with outputs theta, alpha and tip. The file is written
+    as PNG whatever the name's extension.
     """
     t = np.asarray(traj.t, dtype=float)
     u = np.asarray(traj.u, dtype=float)
     x = np.asarray(traj.x, dtype=float)
     n = t.shape[0] if t.ndim == 1 else -1
-    if t.ndim != 1 or u.shape != (n,) or x.shape != (n, 4):
+    if t.ndim != 1 or u.shape != (n,) or x.shape[:-1] != (n,):
         raise ValueError("plot_trajectory needs an unbatched trajectory: t (N,), u (N,), "
-                         f"x (N, 4); got t {t.shape}, u {u.shape}, x {x.shape}")
-    theta, alpha = np.degrees(x[:, 0]), np.degrees(x[:, 1])
+                         f"x (N, n); got t {t.shape}, u {u.shape}, x {x.shape}")
+    theta, alpha = np.degrees(np.asarray(traj.theta)), np.degrees(np.asarray(traj.alpha))
+    tip = np.degrees(np.asarray(traj.tip))
 
     fig = Figure(figsize=(8.0, 7.0), layout="constrained")
     ax_u, ax_theta, ax_alpha = fig.subplots(3, 1, sharex=True)
     ax_u.step(t, u, where="post", color="tab:gray")  # u_k is held on [t_k, t_k+1)
     ax_u.set_ylabel("voltage u [V]")
     ax_theta.plot(t, theta, label="hub θ")
-    ax_theta.plot(t, theta + alpha, label="tip θ + α")
+    ax_theta.plot(t, tip, label="tip")
     ax_theta.set_ylabel("angle [deg]")
     ax_theta.legend(loc="best")
     ax_alpha.plot(t, alpha, color="tab:red")
@@ -55,8 +57,9 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
     """Write a PNG laying fitted responses over measured ones, with residuals.
 
     ``records`` have ``t``, ``theta``, ``alpha`` (N,) [s, rad]; ``predictions`` are the
-    matching (N, 4) simulated states. One column per record: θ measured and fitted [deg],
-    α measured and fitted [deg], and both residuals [deg].
+    matching simulated (N, ≥ 2) arrays whose first two columns are θ and α as measured (the
+    states of ``flexjoint``, or a plant's measured outputs). One column per record: θ
+    measured and fitted [deg], α measured and fitted [deg], and both residuals [deg].
     """
     fig = Figure(figsize=(5.0 * len(records) + 1.0, 7.0), layout="constrained")
     axes = np.atleast_2d(fig.subplots(3, len(records), sharex="col", squeeze=False))

@@ -37,6 +37,7 @@ from .model import COULOMB_SMOOTHING
 from .params import Params
 from .plants import FLEXJOINT, Plant, get_plant
 from .stepper import adaptive_step, tsit5_step
+from .tolerances import DEFAULT_TOLERANCES
 
 METHODS = ("zoh", "ode")
 
@@ -338,9 +339,9 @@ def simulate(
     x0: ArrayLike | None = None,
     method: str = "zoh",
     plant: str | Plant | None = None,
-    rtol: float = 1e-7,
-    atol: float = 1e-9,
-    max_steps: int = 256,
+    rtol: float = DEFAULT_TOLERANCES.rtol,
+    atol: float = DEFAULT_TOLERANCES.atol,
+    max_steps: int = DEFAULT_TOLERANCES.max_steps,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
     autodiff: str = "reverse",
 ) -> Trajectory:
@@ -399,9 +400,10 @@ def simulate(
                       state_names=plant.state_names, output_names=plant.output_names)
 
 
-def simulate_with_status(params, u, *, x0, dt, method="zoh", plant=None, rtol=1e-7,
-                         atol=1e-9, max_steps=256, coulomb_smoothing=COULOMB_SMOOTHING,
-                         autodiff="reverse"):
+def simulate_with_status(params, u, *, x0, dt, method="zoh", plant=None,
+                         rtol=DEFAULT_TOLERANCES.rtol, atol=DEFAULT_TOLERANCES.atol,
+                         max_steps=DEFAULT_TOLERANCES.max_steps,
+                         coulomb_smoothing=COULOMB_SMOOTHING, autodiff="reverse"):
     """:func:`simulate` without the checks: ``(t, x, status)``, status 0 when it went
     well (for callers that handle failures themselves inside their own ``jit``, like the
     fit). ``u`` and ``x0`` must already be float arrays of one dtype."""

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize
+import scipy.signal
 
 import sysid
 from sysid import analysis
@@ -333,3 +334,78 @@ def test_departure_bad_input():
         analysis.nonlinear_departure(V, [0.1], kind="sweep")
     with pytest.raises(ValueError, match="amplitudes"):
         analysis.nonlinear_departure(V, [0.0, 0.1])
+
+
+# --- a plant with two link modes (flexlink:2, MODEL.md §9) -----------------------------------
+
+# mode 2: a tenth of mode 1's inertia, hub-held frequency 6.3 × mode 1's, lightly damped, seen by
+# the gauge with weight 1/2
+LINK2 = Q.replace(Jl2=0.1 * Q.Jl, Ks2=0.1 * 6.3**2 * Q.Ks, Bl2=1e-5, c2=0.5)
+FLEXLINK2 = sysid.plants.get_plant("flexlink:2")
+
+
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")  # scipy's own ss2tf
+def test_flexlink2_response_of_each_output_is_the_state_space_formula():
+    omega = 2 * np.pi * np.geomspace(0.5, 60.0, 301)
+    ours = analysis.frequency_response(LINK2, omega, plant="flexlink:2")
+    lin = FLEXLINK2.linear_model(LINK2)
+    A, B, C, D = (np.asarray(m, float) for m in (lin.A, lin.B, lin.C, lin.D))
+    assert A.shape == (6, 6) and ours.outputs == ("theta", "alpha", "tip")
+    assert ours.response.shape == (301, 3)
+    direct = np.stack([(C @ np.linalg.solve(1j * w * np.eye(6) - A, B) + D)[:, 0]
+                       for w in omega])
+    np.testing.assert_allclose(np.asarray(ours.response), direct, rtol=1e-10)
+    for k, name in enumerate(ours.outputs):
+        _, ref = scipy.signal.freqresp(scipy.signal.StateSpace(A, B, C[k:k + 1], D[k:k + 1]),
+                                       w=omega)
+        scale = np.max(np.abs(ref))
+        np.testing.assert_allclose(np.asarray(ours.response[:, k]), ref, rtol=1e-7,
+                                   atol=1e-9 * scale, err_msg=name)
+    # the gauge reads α₁ + c₂ α₂: its response is that combination of the two state responses
+    x = np.stack([np.linalg.solve(1j * w * np.eye(6) - A, B)[:, 0] for w in omega])
+    np.testing.assert_allclose(np.asarray(ours.response[:, 1]), x[:, 1] + 0.5 * x[:, 2],
+                               rtol=1e-10)
+    # python-control export names the plant's states and outputs
+    sys = analysis.to_control(LINK2, plant="flexlink:2")
+    assert sys.state_labels == list(FLEXLINK2.state_names)
+    assert sys.output_labels == ["theta", "alpha", "tip"]
+
+
+def test_flexlink2_resonances_are_at_both_pole_pairs_and_theta_notches_at_hub_held():
+    lam = np.linalg.eigvals(np.asarray(FLEXLINK2.linear_model(LINK2).A, float))
+    upper = np.sort(np.abs(lam[lam.imag > 1e-6])) / (2 * math.pi)  # 4.947 and 26.62 Hz
+    res = analysis.resonances(LINK2, plant="flexlink:2")
+    assert set(res) == {"theta", "alpha", "tip"}
+    alpha = res["alpha"]
+    assert alpha.resonance_hz.size == 2
+    # mode 1 (ζ = 0.130) peaks 1.4 % below |λ|/2π (4.879 Hz), mode 2 (ζ = 0.0058) within 1e-4
+    assert alpha.resonance_hz[0] == pytest.approx(upper[0], rel=0.02)
+    assert alpha.resonance_hz[1] == pytest.approx(upper[1], rel=2e-4)
+    for f, g in zip(alpha.resonance_hz, alpha.peak_gain, strict=True):
+        direct = abs(analysis.frequency_response(LINK2, [2 * math.pi * f],
+                                                 plant="flexlink:2").response[0, 1])
+        assert g == pytest.approx(float(direct), rel=1e-12)
+    # with the hub held still each link mode rings alone: V -> θ vanishes at √(Ks_i/Jl_i)
+    held = FLEXLINK2.hub_held_hz(LINK2)  # 4.0796 and 25.7012 Hz
+    assert res["theta"].antiresonance_hz == pytest.approx(held, rel=1e-6)
+    z = analysis.zeros(LINK2, plant="flexlink:2")["theta"]
+    assert np.sort(np.abs(z)) == pytest.approx(np.repeat(2 * math.pi * held, 2), rel=1e-9)
+
+
+def test_flexlink2_step_and_departure_use_the_plant():
+    step = analysis.step_response(LINK2, volts=1.0, duration=4.0, plant="flexlink:2")
+    assert step.trajectory.x.shape == (2001, 6)
+    assert set(step.metrics) == {"theta", "alpha", "tip"}
+    assert not step.metrics["theta"].settles and step.metrics["alpha"].settles
+    # the hub ends at the speed bV/(Beq + Bemf) per volt, whatever the link modes (to 1e-4:
+    # mode 2 decays at only 0.97 /s and still wobbles the hub by 9e-6 of it after 4 s)
+    b_v, b_emf = sysid.motor_gains(LINK2)
+    theta = np.asarray(step.trajectory.theta)
+    assert (theta[-1] - theta[-101]) / 0.2 == pytest.approx(float(b_v / (LINK2.Beq + b_emf)),
+                                                            rel=1e-4)
+    # the vertical arm's departure grows as the swing amplitude squared for two modes too
+    dep = analysis.nonlinear_departure(LINK2.replace(g=9.81), [0.05, 0.1], duration=0.5,
+                                       plant="flexlink:2")
+    assert dep.outputs == ("theta", "alpha", "tip") and dep.relative_error.shape == (2, 3)
+    np.testing.assert_allclose(dep.relative_error[1] / dep.relative_error[0], 4.0, rtol=0.03)
+    assert dep.linear_range(0.5, output="alpha") == math.inf

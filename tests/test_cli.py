@@ -16,7 +16,7 @@ import pytest
 
 import sysid
 from sysid import signals
-from sysid.cli import CSV_COLUMNS, main
+from sysid.cli import csv_columns, main
 
 N, DT = 1001, 0.002
 RECORD = ["--duration", "2.002", "--dt", "0.002"]
@@ -51,7 +51,7 @@ def golden(tmp_path_factory):
 
 def test_golden_step_response(golden, capsys):
     header, table = read_output(golden)
-    assert header == HEADER == ",".join(CSV_COLUMNS)
+    assert header == HEADER == ",".join(csv_columns(sysid.FLEXJOINT))
     assert table.shape == (N, 7)
     np.testing.assert_array_equal(table[:, 0], DT * np.arange(N))
     np.testing.assert_array_equal(table[:, 1], np.ones(N))

@@ -3,8 +3,10 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
+import sysid
 from sysid.cli import main
 
 
@@ -29,6 +31,10 @@ def test_analyze_json_reproduces_the_reference_numbers(tmp_path, capsys):
     assert doc["frequencies_hz"] == pytest.approx(
         {"free_free": 5.37406, "hub_fixed": 4.07956, "oscillatory": 4.97267}, rel=1e-5)
     assert doc["damping_ratio"] == pytest.approx(0.14282, rel=1e-4)
+    assert doc["plant"] == "flexjoint" and len(doc["modes"]) == 1  # its one pair, as above
+    assert doc["modes"][0]["frequency_hz"] == doc["frequencies_hz"]["oscillatory"]
+    assert doc["modes"][0]["damping_ratio"] == doc["damping_ratio"]
+    assert doc["hub_held_hz"] == pytest.approx([4.07956], rel=1e-5)
     assert doc["dc_speed_gain"] == pytest.approx(1.8210380, rel=1e-7)
     assert doc["critical_voltage"] is None  # horizontal: no gravity limit
     assert set(doc["step"]) == {"theta", "alpha", "tip"}
@@ -80,6 +86,34 @@ def test_analyze_set_override_moves_the_arm_mode(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_analyze_flexlink2_lists_both_link_modes(tmp_path, capsys):
+    # MODEL.md §9: mode 2 with a tenth of the inertia and 6.3 × the hub-held frequency
+    jl, ks = 1.900211e-3, 1.248497532
+    jl2, ks2 = 0.1 * jl, 0.1 * 6.3**2 * ks
+    out = tmp_path / "l2.json"
+    assert main(["analyze", "--params", "quanser2010", "--plant", "flexlink:2", "--set",
+                 f"Jl2={jl2!r},Ks2={ks2!r},Bl2=1e-5,c2=0.5", "--duration", "1", "--json",
+                 str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "oscillatory pairs 4.94718 Hz (zeta 0.13045), 26.62258 Hz (zeta 0.00581)" in printed
+    doc = json.loads(out.read_text())
+    assert doc["plant"] == "flexlink:2" and len(doc["poles"]) == 6
+    # every pair, by rising frequency, as numpy finds them in the linear model's A
+    params = sysid.load_params("quanser2010").replace(Jl2=jl2, Ks2=ks2, Bl2=1e-5, c2=0.5)
+    lam = np.linalg.eigvals(np.asarray(sysid.linear_model(params, plant="flexlink:2").A))
+    upper = lam[lam.imag > 1e-6][np.argsort(np.abs(lam[lam.imag > 1e-6]))]
+    assert [m["frequency_hz"] for m in doc["modes"]] == pytest.approx(
+        np.abs(upper) / (2 * math.pi), rel=1e-10)
+    assert [m["damping_ratio"] for m in doc["modes"]] == pytest.approx(
+        -upper.real / np.abs(upper), rel=1e-8)
+    assert doc["hub_held_hz"] == pytest.approx(
+        [math.sqrt(ks / jl) / (2 * math.pi), math.sqrt(ks2 / jl2) / (2 * math.pi)], rel=1e-12)
+    # the least-damped pair is mode 2; the α channel resonates at both
+    assert doc["frequencies_hz"]["oscillatory"] == pytest.approx(26.62258, rel=1e-6)
+    assert len(doc["resonances"]["alpha"]["resonance_hz"]) == 2
+    assert set(doc["step"]) == {"theta", "alpha", "tip"}
+
+
 @pytest.mark.parametrize("args,message", [
     (["--params", "nosuch"], "--params"),
     (["--params", "quanser2010", "--set", "Ks=abc"], "Ks"),
@@ -93,6 +127,8 @@ def test_analyze_set_override_moves_the_arm_mode(tmp_path, capsys):
     (["--params", "quanser2010", "--json", "/nonexistent/dir/a.json"], "does not exist"),
     (["--params", "quanser2010", "--plots", "/nonexistent/dir/figs"], "does not exist"),
     (["--params", "quanser2010", "--bogus"], "unrecognized"),
+    (["--params", "quanser2010", "--plant", "flexlink:2"], "needs parameter 'Jl2'"),
+    (["--params", "quanser2010", "--plant", "flexbeam"], "--plant"),
 ])
 def test_analyze_bad_input_is_one_line_and_status_2(args, message, capsys, tmp_path):
     assert main(["analyze", *args]) == 2

@@ -68,6 +68,28 @@ def test_si_on_a_sample_grid_from_params(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_flexlink2_shaper_covers_both_link_modes(tmp_path, capsys):
+    q = sysid.load_params("quanser2010")
+    jl2, ks2 = 0.1 * q.Jl, 0.1 * 6.3**2 * q.Ks  # MODEL.md §9: f2/f1 = 6.3 with the hub held
+    doc = run(tmp_path, "--params", "quanser2010", "--plant", "flexlink:2", "--set",
+              f"Jl2={jl2!r},Ks2={ks2!r},Bl2=1e-5,c2=0.5", "--kind", "zv", "--band", "0.1")
+    wn, zeta = shaping.oscillatory_modes(q.replace(Jl2=jl2, Ks2=ks2, Bl2=1e-5, c2=0.5),
+                                         plant="flexlink:2")
+    assert [m["wn"] for m in doc["modes"]] == pytest.approx(wn, rel=1e-12)
+    assert [m["zeta"] for m in doc["modes"]] == pytest.approx(zeta, rel=1e-12)
+    assert doc["wn"] == pytest.approx(wn[0], rel=1e-12)  # Td is the slowest mode's
+    # one ZV per mode, convolved: 4 impulses, zero vibration at both modes
+    sh = shaping.Shaper(doc["amplitudes"], doc["times"])
+    assert sh.n_impulses == 4
+    assert np.max(np.asarray(shaping.residual_vibration(sh, wn, zeta))) < 1e-12
+    assert doc["duration"] == pytest.approx(sum(0.5 * m["td"] for m in doc["modes"]),
+                                            rel=1e-12)
+    # the worst case over both ±10 % bands is the larger of the per-mode ones (14.5 %)
+    assert doc["vmax_band"] == pytest.approx(max(m["vmax_band"] for m in doc["modes"]))
+    assert doc["vmax_band"] == pytest.approx(0.14509, rel=1e-3)
+    assert "mode 2" in capsys.readouterr().out
+
+
 def test_plot_is_written(tmp_path, capsys):
     fig = tmp_path / "s.png"
     assert main(["shape", "--wn", "10", "--zeta", "0.1", "--kind", "ei", "--plot",
@@ -78,6 +100,7 @@ def test_plot_is_written(tmp_path, capsys):
 
 @pytest.mark.parametrize("args,message", [
     (["--kind", "zv"], "--wn"),
+    (["--wn", "10", "--zeta", "0.1", "--plant", "flexlink:2", "--kind", "zv"], "--plant needs"),
     (["--wn", "10", "--kind", "zv"], "--wn"),
     (["--wn", "10", "--zeta", "0.1", "--params", "quanser2010", "--kind", "zv"], "either"),
     (["--wn", "-1", "--zeta", "0.1", "--kind", "zv"], "--wn"),

@@ -66,3 +66,33 @@ def test_tune_bad_input(args, message, capsys):
     assert main(["tune", "--params", "quanser2010", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and message in err and "Traceback" not in err
+
+
+LINK2 = "Jl2=2.4e-4,Ks2=6.2586,Bl2=1e-5,c2=0.5"  # mode 2 at 6.3 x mode 1 with the hub held
+
+
+def test_tune_a_two_mode_link(tmp_path, capsys):
+    out = tmp_path / "l.json"
+    assert main(["tune", "--params", "quanser2010", "--plant", "flexlink:2", "--set", LINK2,
+                 "--horizon", "0.8", "--json", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "(flexlink:2)" in captured.err and "settling target" in captured.err
+    doc = json.loads(out.read_text())
+    assert doc["plant"] == "flexlink:2" and len(doc["K"]) == 6
+    assert doc["states"] == ["theta", "alpha1", "alpha2", "theta_dot", "alpha1_dot",
+                             "alpha2_dot"]
+    assert doc["feasible"]
+    m, base = doc["metrics"], doc["baseline_lqr"]["metrics"]
+    assert m["tip_overshoot_pct"] <= 2.0 and m["max_alpha_deg"] <= 3.0
+    assert base["tip_overshoot_pct"] == pytest.approx(8.4, abs=0.3)  # LQR misses 2 %
+    assert m["tip_settling_s"] < base["tip_settling_s"] - 0.05
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--plant", "flexlink:9"], "--plant"),
+    (["--plant", "flexlink:2"], "Jl2"),
+])
+def test_tune_bad_plant(args, message, capsys):
+    assert main(["tune", "--params", "quanser2010", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err and "Traceback" not in err

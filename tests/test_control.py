@@ -13,6 +13,7 @@ import scipy.signal
 
 import sysid
 from sysid import control, shaping
+from sysid.control._loss import _sampled_loop_matrix
 
 Q = sysid.load_params("quanser2010")
 V = sysid.load_params("thesis_vertical")
@@ -261,3 +262,216 @@ def test_tune_and_grid_bad_input():
     only_ks = control.grid_samples(Q, {"Ks": 0.1}, levels=3)
     np.testing.assert_allclose(only_ks.Ks, Q.Ks * np.array([0.9, 1.0, 1.1]))
     assert float(only_ks.Jl) == Q.Jl
+
+
+# --- every plant: a two-mode link and a plant defined here ----------------------------------
+
+FL2 = "flexlink:2"
+JL2 = 2.4e-4
+# mode 2 with the hub held at 6.3 x mode 1's frequency (4.08 Hz -> 25.7 Hz)
+P2 = Q.replace(Jl2=JL2, Ks2=JL2 * 6.3**2 * Q.Ks / Q.Jl, Bl2=1e-5, c2=0.5)
+# the same link on the vertical rig (gravity on mode 1)
+V2 = V.replace(Jl2=JL2, Ks2=JL2 * 6.3**2 * V.Ks / V.Jl, Bl2=1e-5, c2=0.5)
+
+
+def link_loop(params, gains, reference, *, dt, vmax, filtered=False, hz=50.0, zeta=0.9):
+    """A plain numpy loop for flexlink:2: scipy's expm for the plant, cont2discrete for the
+    filter, a list as the delay line, the gauge read as gs (alpha1 + c2 alpha2)."""
+    lin = sysid.linear_model(params, plant=FL2)
+    a, b = np.asarray(lin.A), np.asarray(lin.B)
+    m = scipy.linalg.expm(np.block([[a, b], [np.zeros((1, 7))]]) * dt)
+    ad, bd = m[:6, :6], m[:6, 6]
+    w = 2 * math.pi * hz
+    fa, fb, _, _, _ = scipy.signal.cont2discrete(
+        (np.array([[0, 1], [-w * w, -2 * zeta * w]]), np.array([[0], [w * w]]),
+         np.eye(2), np.zeros((2, 1))), dt, method="zoh")
+    gs, c2 = params.gs, params.c2
+    line = [0.0] * params.delay
+    x = np.zeros(6)
+    filters = [np.zeros(2), np.zeros(2)]
+    xs, us = [], []
+    for r in reference:
+        measured = np.array([x[0], gs * (x[1] + c2 * x[2])])
+        if filtered:
+            estimate = np.array([measured[0], measured[1] / gs, 0.0,
+                                 filters[0][1], filters[1][1] / gs, 0.0])
+            filters = [fa @ f + fb[:, 0] * y for f, y in zip(filters, measured, strict=True)]
+        else:
+            estimate = x
+        u = float(np.clip(gains @ (np.array([r, 0, 0, 0, 0, 0]) - estimate), -vmax, vmax))
+        line.append(u)
+        applied = line.pop(0) + params.u0
+        xs.append(x)
+        us.append(u)
+        x = ad @ x + bd * applied
+    return np.array(xs), np.array(us)
+
+
+def test_lqr_weights_follow_the_plant_state_layout():
+    q, r = control.lqr_weights()
+    np.testing.assert_array_equal(q, np.diag([170.0, 50.0, 0.2, 2.0]))
+    np.testing.assert_array_equal(r, [[1.0]])
+    np.testing.assert_array_equal(control.lqr_weights("flexlink:1")[0], q)
+    np.testing.assert_array_equal(control.lqr_weights(FL2)[0],
+                                  np.diag([170.0, 50.0, 50.0, 0.2, 2.0, 2.0]))
+    np.testing.assert_array_equal(control.lqr_weights("flexlink:3")[0],
+                                  np.diag([170.0, 50, 50, 50, 0.2, 2, 2, 2]))
+
+
+def test_two_mode_lqr_equals_python_control_and_its_loop_is_stable():
+    weights = np.diag([170.0, 50.0, 50.0, 0.2, 2.0, 2.0])
+    ad, bd = (np.asarray(v) for v in sysid.discretize(P2, DT, plant=FL2))
+    k_ct, _, poles = ct.dlqr(ad, bd[:, None], weights, 1)
+    k = control.lqr(P2, dt=DT, plant=FL2)
+    assert k.shape == (6,)
+    np.testing.assert_allclose(k, k_ct[0], rtol=1e-8)
+    closed = np.linalg.eigvals(ad - bd[:, None] @ k[None])
+    assert np.max(np.abs(closed)) < 0.9999  # inside the unit circle
+    np.testing.assert_allclose(np.sort_complex(closed), np.sort_complex(poles), rtol=1e-8)
+    lin = sysid.linear_model(P2, plant=FL2)
+    k_c, _, _ = ct.lqr(np.asarray(lin.A), np.asarray(lin.B), weights, 1)
+    np.testing.assert_allclose(control.lqr(P2, plant=FL2), k_c[0], rtol=1e-8)
+    # pole placement on the six states reaches the poles asked for
+    wanted = np.array([-12 + 16j, -12 - 16j, -20, -25, -30 + 150j, -30 - 150j])
+    placed = control.place(P2, wanted, plant=FL2)
+    got = np.linalg.eigvals(np.asarray(lin.A) - np.asarray(lin.B) @ placed[None])
+    np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(wanted), rtol=1e-7)
+
+
+def test_two_mode_loop_zoh_and_ode_agree_for_a_small_step():
+    k = control.lqr(V2, plant=FL2)
+    small = control.step_reference(math.radians(2.0), 1.0, DT, plant=FL2)
+    lin = control.closed_loop(V2, k, small, plant=FL2)
+    nl = control.closed_loop(V2, k, small, plant=FL2, method="ode")
+    assert lin.x.shape == nl.x.shape == (small.size, 6)
+    assert lin.state_names == ("theta", "alpha1", "alpha2", "theta_dot", "alpha1_dot",
+                               "alpha2_dot")
+    # gravity's sin(theta + alpha1) is within 0.1 % of linear at 2 degrees
+    assert float(jnp.max(jnp.abs(lin.tip - nl.tip))) < 2e-3 * math.radians(2.0)
+    assert float(jnp.max(jnp.abs(lin.alpha - nl.alpha))) < 2e-3 * float(
+        jnp.max(jnp.abs(lin.alpha)))
+    # the tip and the gauge are the plant's outputs: theta + alpha1 + alpha2, alpha1 + c2 alpha2
+    x = np.asarray(lin.x)
+    np.testing.assert_allclose(lin.tip, x[:, 0] + x[:, 1] + x[:, 2], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(lin.alpha, x[:, 1] + 0.5 * x[:, 2], rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("delay,u0,filtered", [(1, 0.0, False), (1, 0.0, True),
+                                               (2, 0.3, False)])
+def test_two_mode_loop_with_delay_matches_a_hand_rolled_buffer(delay, u0, filtered):
+    params = P2.replace(delay=delay, u0=u0, gs=1.1)
+    k = control.lqr(params, plant=FL2)
+    ref = control.step_reference(STEP, 0.6, DT, plant=FL2)
+    ours = control.closed_loop(params, k, ref, plant=FL2, vmax=3.0,
+                               velocity="filtered" if filtered else "exact")
+    xs, us = link_loop(params, k, np.asarray(ref), dt=DT, vmax=3.0, filtered=filtered)
+    np.testing.assert_allclose(np.asarray(ours.x), xs, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ours.u), us, rtol=1e-9, atol=1e-12)
+    # the delay matters: without it the record differs by far more than the tolerance
+    prompt = control.closed_loop(params.replace(delay=0), k, ref, plant=FL2, vmax=3.0,
+                                 velocity="filtered" if filtered else "exact")
+    assert float(jnp.max(jnp.abs(prompt.x - ours.x))) > 1e-3
+
+
+def test_voltage_bias_shifts_the_rest_as_the_static_gain_predicts():
+    u0 = 0.5
+    params = P2.replace(u0=u0)
+    k = control.lqr(params, plant=FL2)
+    loop = control.closed_loop(params, k, np.zeros(round(3.0 / DT) + 1), plant=FL2)
+    # equilibrium of x' = A x + B (u0 - K x): x = -(A - B K)^-1 B u0
+    lin = sysid.linear_model(params, plant=FL2)
+    a, b = np.asarray(lin.A), np.asarray(lin.B)
+    expected = -np.linalg.solve(a - b @ k[None], b[:, 0] * u0)
+    np.testing.assert_allclose(np.asarray(loop.x[-1]), expected, atol=1e-7)
+    # with g = 0 the springs are relaxed at rest and the loop must cancel the bias:
+    # u = -u0, theta = u0 / K_theta, no deflection
+    assert float(loop.u[-1]) == pytest.approx(-u0, abs=1e-6)
+    assert expected[0] == pytest.approx(u0 / k[0], rel=1e-9)
+    assert abs(expected[0]) > 0.03 and np.max(np.abs(expected[1:])) < 1e-9
+
+
+def test_short_tune_on_a_two_mode_link_beats_its_lqr_start():
+    reports = []
+    result = control.tune(P2, plant=FL2, horizon=1.0, max_rounds=3, progress=reports.append)
+    base, m = result.baseline_metrics, result.metrics
+    np.testing.assert_allclose(result.baseline_gains, control.lqr(P2, plant=FL2))
+    # the LQR start breaks the 2 % overshoot and the 3 degree deflection limit ...
+    assert float(base.tip_overshoot_pct) == pytest.approx(8.4, abs=0.3)
+    assert float(base.max_alpha_deg) == pytest.approx(3.09, abs=0.03)
+    # ... the tuned gains meet both and settle faster
+    assert result.feasible and result.gains.shape == (6,)
+    assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0
+    assert float(m.tip_settling_s) < float(base.tip_settling_s) - 0.05
+    # progress: one report per solve, in the one protocol
+    assert [p.iteration for p in reports] == list(range(1, len(result.history) + 1))
+    assert all(p.task == "tune" and p.stage == "target" for p in reports)
+    assert set(reports[-1].detail) == {"target", "met", "settling", "evaluations"}
+    assert reports[-1].detail["evaluations"] == result.evaluations
+    assert "settling target" in reports[-1].message and reports[-1].loss >= 0
+    doc = result.to_dict(params="P2")
+    assert doc["plant"] == FL2 and len(doc["K"]) == 6 and doc["states"][2] == "alpha2"
+    assert doc["step_deg"] == 20.0 and doc["params"] == "P2" and doc["feasible"]
+
+
+class Motor(sysid.plants.Plant):
+    """A rigid hub (states theta, theta_dot): the smallest plant the loop must handle."""
+
+    spec = "motor"
+    state_names = ("theta", "theta_dot")
+    output_names = ("theta",)
+    measured = ("theta",)
+    param_names = ("Jh", "Beq", "Km", "Kt", "Kg", "Rm", "eta_g", "eta_m")
+    hub_position = 0
+    hub_rate = 1
+
+    def coefficients(self, params):
+        gain, damping = sysid.plants.motor_gains(params)
+        return (gain / params.Jh, (params.Beq + damping) / params.Jh)
+
+    def rates(self, coefficients, x, u, *, coulomb_smoothing):
+        gain, damping = coefficients
+        return (x[1], gain * u - damping * x[1])
+
+    def output_matrix(self, params):
+        return jnp.array([[1.0, 0.0]])
+
+
+def test_a_plant_defined_outside_the_package_runs_the_loop():
+    motor = Motor()
+    q, _ = control.lqr_weights(motor)
+    np.testing.assert_array_equal(q, np.diag([170.0, 0.2]))
+    k = control.lqr(Q, plant=motor)
+    lin = motor.linear_model(Q)
+    k_ct, _, _ = ct.lqr(np.asarray(lin.A), np.asarray(lin.B), q, 1)
+    np.testing.assert_allclose(k, k_ct[0], rtol=1e-8)
+    ref = control.step_reference(STEP, 0.5, DT, plant=motor)
+    exact = control.closed_loop(Q, k, ref, plant=motor)
+    filtered = control.closed_loop(Q, k, ref, plant=motor, velocity="filtered")
+    ode = control.closed_loop(Q, k, ref, plant=motor, method="ode")
+    assert exact.x.shape == (ref.size, 2)
+    np.testing.assert_allclose(exact.tip, exact.x[:, 0])  # no tip output: the hub
+    assert float(jnp.max(jnp.abs(exact.alpha))) == 0.0
+    assert float(exact.tip[-1]) == pytest.approx(STEP, rel=1e-3)
+    assert float(filtered.tip[-1]) == pytest.approx(STEP, rel=1e-2)
+    assert float(jnp.max(jnp.abs(ode.x - exact.x))) < 1e-6
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 2\)"):
+        control.closed_loop(Q, np.ones(4), ref, plant=motor)
+
+
+def test_the_stability_constraint_sees_the_delay_line():
+    # tune's sampled closed-loop matrix with a d-sample delay line: its powers are the loop
+    params = P2.replace(delay=2)
+    k = control.lqr(params, plant=FL2)
+    ad, bd = sysid.discretize(params, DT, plant=FL2)
+    m = np.asarray(_sampled_loop_matrix(ad[None], bd[None], jnp.asarray(k), 2))[0]
+    assert m.shape == (8, 8)
+    x0 = np.array([0.1, 0.01, 0.0, 0.0, 0.0, 0.0])
+    loop = control.closed_loop(params, k, np.zeros(80), x0=x0, plant=FL2, vmax=1e9)
+    s, xs = np.r_[x0, 0.0, 0.0], []
+    for _ in range(80):
+        xs.append(s[:6])
+        s = m @ s
+    np.testing.assert_allclose(np.array(xs), np.asarray(loop.x), rtol=1e-9, atol=1e-14)
+    # two samples of delay cost the LQR loop damping: its slowest pole moves out
+    prompt = np.asarray(_sampled_loop_matrix(ad[None], bd[None], jnp.asarray(k), 0))[0]
+    assert np.max(np.abs(np.linalg.eigvals(m))) > np.max(np.abs(np.linalg.eigvals(prompt)))

@@ -584,7 +584,130 @@ def test_robust_shaper_judged_by_the_motion_it_produces():
     (lambda: Shaper.from_dict({"times": [0.0]}), "needs 'amplitudes'"),
     (lambda: shaping.draw_params(Q, ("Kx",), np.eye(1), 3), "unknown parameter"),
     (lambda: shaping.draw_params(Q, ("Ks", "Jl"), np.eye(1), 3), "covariance must be"),
+    (lambda: shaping.multimode([WN, 2 * WN], ZETA, kind="magic"), "kind must be one of"),
+    (lambda: shaping.robust(np.array([WN]), [0.0], max_duration=TD, plant="flexlink:2"),
+     "plant= applies"),
+    (lambda: shaping.worst_vibration(shaping.zv(WN), [WN, 2 * WN], 0.0, band=[0.1, 0.2, 0.3]),
+     "does not match the modes"),
+    (lambda: shaping.design([WN, 2 * WN], ZETA, max_duration=TD, band=[0.1, 1.2]),
+     "band must be"),
+    (lambda: shaping.residual_arm_vibration(Q, shaping.zv(WN), np.ones(5), dt=0.01,
+                                            output="beta"), "output must be one of"),
+    (lambda: shaping.oscillatory_modes(Q, plant="flexlink:2"), "needs parameter 'Jl2'"),
 ])
 def test_bad_input_raises_value_error(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+# --- the two link modes of flexlink:2 -----------------------------------------------------------
+
+# MODEL.md §9: a second link mode with 1/10 of mode 1's inertia and a hub-held frequency 6.3 times
+# mode 1's (√(Ks2/Jl2) = 6.3·√(Ks/Jl)), lightly damped, read by the gauge with weight 1/2
+LINK2 = Q.replace(Jl2=0.1 * Q.Jl, Ks2=0.1 * 6.3**2 * Q.Ks, Bl2=1e-5, c2=0.5)
+FLEXLINK2 = sysid.plants.get_plant("flexlink:2")
+
+
+def link2_pairs(params=LINK2):
+    """(ωn, ζ) of the upper members of A's complex eigenvalues, by rising |λ| (numpy)."""
+    lam = np.linalg.eigvals(np.asarray(FLEXLINK2.linear_model(params).A, float))
+    upper = lam[lam.imag > 1e-6]
+    upper = upper[np.argsort(np.abs(upper))]
+    return np.abs(upper), -upper.real / np.abs(upper)
+
+
+def test_oscillatory_modes_are_the_pole_pairs_of_every_plant():
+    wn, zeta = shaping.oscillatory_modes(LINK2, plant="flexlink:2")
+    wn_np, zeta_np = link2_pairs()
+    assert wn.shape == zeta.shape == (2,)
+    np.testing.assert_allclose(wn, wn_np, rtol=1e-10)
+    np.testing.assert_allclose(zeta, zeta_np, rtol=1e-8)
+    # 4.947 and 26.62 Hz: mode 1 damped by the hub's back-EMF (ζ 0.130), mode 2 barely (0.0058)
+    assert wn / (2 * math.pi) == pytest.approx([4.94718, 26.62258], rel=1e-5)
+    assert zeta == pytest.approx([0.130445, 0.0058114], rel=1e-4)
+    # arm_mode is the least-damped of them: flexjoint's one pair, flexlink:2's mode 2
+    assert shaping.arm_mode(LINK2, plant="flexlink:2") == (wn[1], zeta[1])
+    w_q, z_q = shaping.oscillatory_modes(Q)
+    assert w_q.shape == (1,) and shaping.arm_mode(Q) == (w_q[0], z_q[0])
+    # a batch of parameter sets: (M, K)
+    batch = LINK2.replace(Ks2=np.array([0.9, 1.0, 1.1]) * LINK2.Ks2)
+    wn_b, zeta_b = shaping.oscillatory_modes(batch, plant="flexlink:2")
+    assert wn_b.shape == zeta_b.shape == (3, 2)
+    np.testing.assert_allclose(wn_b[1], wn, rtol=1e-12)
+    assert np.all(np.diff(wn_b[:, 1]) > 0)
+
+
+def test_multimode_shaper_quiets_both_link_modes_where_one_zv_leaves_mode_2_ringing():
+    wn, zeta = shaping.oscillatory_modes(LINK2, plant="flexlink:2")
+    step = np.ones(200)
+    zv1 = shaping.zv(wn[0], zeta[0])
+    both = shaping.multimode(wn, zeta, kind="zv")
+    assert both.n_impulses == 4
+    assert float(both.duration) == pytest.approx(float(zv1.duration)
+                                                 + float(shaping.zv(wn[1], zeta[1]).duration))
+    r1 = shaping.residual_arm_vibration(LINK2, zv1, step, dt=0.002, plant="flexlink:2")
+    r2 = shaping.residual_arm_vibration(LINK2, both, step, dt=0.002, plant="flexlink:2")
+    np.testing.assert_allclose(r2.mode_hz, wn / (2 * math.pi), rtol=1e-10)
+    # mode 1 is quieted by both (3.4e-5 and 1.4e-5 of the unshaped step's); mode 2 keeps 66 %
+    # of its ringing under the mode-1 ZV and 0.43 % under the convolution (impulse times split
+    # between samples of 2 ms, a twentieth of mode 2's period)
+    assert r1.reductions[0] < 1e-3 and r1.reductions[1] > 0.5
+    assert np.all(r2.reductions < 0.05)
+    assert r2.reductions[1] < 0.01 * r1.reductions[1]
+    assert r2.shaped_amplitude == pytest.approx(np.sum(r2.shaped_amplitudes))
+    # the modal amplitudes are those of the simulated α: a least-squares fit of the window with
+    # the plant's own exponentials (its real pole and both pairs) gives the same amplitudes
+    lam = np.linalg.eigvals(np.asarray(FLEXLINK2.linear_model(LINK2).A, float))
+    pairs = lam[lam.imag > 1e-6][np.argsort(np.abs(lam[lam.imag > 1e-6]))]
+    real = lam[(np.abs(lam.imag) <= 1e-6) & (np.abs(lam) > 1e-6)]
+    for r in (r1, r2):
+        t = np.asarray(r.unshaped.t)
+        window = t >= r.window_start - 1e-12
+        s = t[window] - t[window][0]
+        basis = [np.ones_like(s)] + [np.exp(p.real * s) for p in real]
+        for p in pairs:
+            decay = np.exp(p.real * s)
+            basis += [decay * np.cos(p.imag * s), decay * np.sin(p.imag * s)]
+        for record, amplitudes in ((r.unshaped, r.unshaped_amplitudes),
+                                   (r.shaped, r.shaped_amplitudes)):
+            y = np.asarray(record.alpha)[window]
+            coef, *_ = np.linalg.lstsq(np.stack(basis, 1), y, rcond=None)
+            fitted = np.hypot(coef[-4::2], coef[-3::2])
+            np.testing.assert_allclose(fitted, amplitudes, rtol=1e-6,
+                                       atol=1e-9 * r.unshaped_amplitude)
+
+
+def test_two_mode_vibration_ratio_is_each_modes_shaper_vibration():
+    # impulse times on the grid, linear plant: each mode's oscillation left over is exactly
+    # V(ωₖ, ζₖ)·e^{ζₖ ωₖ tₙ} of the unshaped one
+    wn, zeta = shaping.oscillatory_modes(LINK2, plant="flexlink:2")
+    dt = 0.002
+    off = shaping.multimode(1.1 * wn, zeta, kind="zv")
+    snapped = Shaper(off.amplitudes, np.round(np.asarray(off.times) / dt) * dt)
+    bang = np.concatenate([np.ones(60), -np.ones(60), np.zeros(100)])
+    r = shaping.residual_arm_vibration(LINK2, snapped, bang, dt=dt, plant="flexlink:2")
+    predicted = np.asarray(shaping.residual_vibration(snapped, wn, zeta)) * np.exp(
+        zeta * wn * float(snapped.duration))
+    np.testing.assert_allclose(r.reductions, predicted, rtol=1e-7)
+
+
+def test_joint_two_mode_design_beats_the_convolved_zvs_over_10_percent_bands():
+    wn, zeta = shaping.oscillatory_modes(LINK2, plant="flexlink:2")
+    conv = shaping.multimode(wn, zeta, kind="zv")
+    # the robust designer over both modes of the parameter set, within the convolution's time
+    d = shaping.robust(LINK2, plant="flexlink:2", max_duration=float(conv.duration), band=0.1,
+                       n_impulses=4, starts=1, initial=conv)
+    assert d.duration <= float(conv.duration) * (1 + 1e-12)
+    worst_conv = max(worst_on_band(conv, w, z, 0.1) for w, z in zip(wn, zeta, strict=True))
+    worst = max(worst_on_band(d.shaper, w, z, 0.1) for w, z in zip(wn, zeta, strict=True))
+    assert worst == pytest.approx(d.max_vibration, rel=1e-6)
+    # measured: 11.59 % against ZV*ZV's 14.51 %, both 0.1207 s (ZVD*ZVD: 2.11 % in 0.2414 s)
+    assert worst_conv == pytest.approx(0.14509, rel=1e-3)
+    assert worst < 0.82 * worst_conv
+    zvd2 = shaping.multimode(wn, zeta, kind="zvd")
+    assert float(zvd2.duration) == pytest.approx(2 * d.duration, rel=1e-9)
+    assert shaping.worst_vibration(zvd2, wn, zeta, band=0.1)[0] == pytest.approx(0.02105,
+                                                                                   rel=1e-3)
+    # one band per mode: ±10 % of mode 1 only, mode 2 at its nominal frequency
+    v_per_mode, _ = shaping.worst_vibration(conv, wn, zeta, band=[0.1, 0.0])
+    assert v_per_mode == pytest.approx(worst_on_band(conv, wn[0], zeta[0], 0.1), rel=1e-6)

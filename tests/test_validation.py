@@ -180,7 +180,8 @@ CASES: dict[str, Case] = {
     "grid unknown parameter": case(lambda d: control.grid_samples(P, {"Kx": 0.2}),
                                    ArgumentError, "spreads", "unknown parameter 'Kx'"),
     "grid of all 15 parameters": case(
-        lambda d: control.grid_samples(P, dict.fromkeys(PARAM_NAMES, 0.1)), WorkLimitError,
+        lambda d: control.grid_samples(P, dict.fromkeys(sysid.params.REQUIRED_PARAMS, 0.1)),
+        WorkLimitError,
         "spreads", "1.435e+07 plants", "max_plants="),
     "grid past max_plants=": case(
         lambda d: control.grid_samples(P, {"Ks": 0.2, "Jl": 0.2}, max_plants=8),
@@ -294,8 +295,10 @@ def test_named_sets_and_model_values_lie_inside_the_ranges():
     # MODEL.md §5's other published values
     for change in ({"Beq": 4e-3}, {"Beq": 0.015}, {"Jh": 2.084e-3}, {"Jl": 5.9e-3}, {"m": 0.4}):
         assert out_of_range(P.replace(**change)) == {}
-    for low, high in PARAM_RANGES.values():
-        assert 0 <= low < high and math.isfinite(high)
+    signed = {"u0", "c2", "c3"}  # the bias and the gauge weights may take either sign
+    for name, (low, high) in PARAM_RANGES.items():
+        assert low < high and math.isfinite(low) and math.isfinite(high)
+        assert (low < 0) == (name in signed), name
     assert PARAM_RANGES["eta_g"] == (0.0, 1.0) and PARAM_RANGES["Ks"] == (1e-4, 1e4)
 
 

@@ -40,7 +40,7 @@ from ._common import (
     new_run,
     report,
 )
-from .simulate import CSV_COLUMNS as CSV_COLUMNS
+from .simulate import csv_columns as csv_columns
 
 _COMMANDS = (simulate, fit, analyze, shape, demo, tune)
 

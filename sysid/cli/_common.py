@@ -174,6 +174,7 @@ def add_params_arguments(command: argparse.ArgumentParser, *, required: bool = T
 def add_model_arguments(command: argparse.ArgumentParser) -> None:
     """The options ``simulate`` and ``synth`` share: parameters, input, record, x0."""
     add_params_arguments(command)
+    add_plant_argument(command)
     command.add_argument("--input", required=True, metavar="SPEC",
                          help="step:A | square:A:FREQ_HZ | chirp:A:F0_HZ:F1_HZ | prbs:A[:SEED] | "
                          "multisine:A:F0_HZ:F1_HZ[:SEED] | file:PATH.csv (column u, one row per "
@@ -182,7 +183,8 @@ def add_model_arguments(command: argparse.ArgumentParser) -> None:
                          help="record length in s: N = round(duration/dt) samples")
     command.add_argument("--dt", required=True, type=float, metavar="S", help="sample time in s")
     command.add_argument("--x0", metavar="TH,AL,THD,ALD",
-                         help="initial state in rad and rad/s (default 0)")
+                         help="initial state in rad and rad/s (default 0), one number per "
+                         "state of the plant (flexlink:2: TH,AL1,AL2,THD,AL1D,AL2D)")
 
 
 def add_output_options(command: argparse.ArgumentParser, *, folder: bool = False) -> None:
@@ -266,15 +268,18 @@ def record_length(duration: float, dt: float, *, args: argparse.Namespace, state
     return n, dt
 
 
-def initial_state(text: str | None) -> np.ndarray | None:
+def initial_state(text: str | None, plant: sysid.Plant = sysid.FLEXJOINT) -> np.ndarray | None:
+    """The ``--x0`` state, one number per state of ``plant`` (None when not given)."""
     if text is None:
         return None
     fields = text.split(",")
-    if len(fields) != 4:
-        raise CommandError(f"--x0 {text!r}: needs 4 comma-separated numbers TH,AL,THD,ALD "
-                           f"(rad, rad, rad/s, rad/s), got {len(fields)}")
+    names = plant.state_names
+    if len(fields) != len(names):
+        raise CommandError(f"--x0 {text!r}: needs {len(names)} comma-separated numbers "
+                           f"({','.join(names)}: rad and rad/s) for plant {plant.spec}, got "
+                           f"{len(fields)}")
     values = []
-    for name, field in zip(sysid.STATE_NAMES, fields, strict=True):
+    for name, field in zip(names, fields, strict=True):
         try:
             value = float(field)
         except ValueError:

@@ -17,6 +17,7 @@ from ._common import (
     CommandError,
     add_output_options,
     add_params_arguments,
+    add_plant_argument,
     commit_files,
     commit_folder,
     file_targets,
@@ -36,12 +37,14 @@ PLOT_FILES = ("bode.png", "pole_zero.png", "step.png")
 def register(commands) -> None:
     ana = commands.add_parser(
         "analyze", help="modal table, resonances and step metrics of a parameter set",
-        description="Print the poles, natural frequencies and damping (MODEL.md section 3), "
-        "the resonances, and the metrics of a voltage step from the hanging rest; optionally "
+        description="Print the poles, natural frequencies and damping (MODEL.md section 3; "
+        "every oscillatory pole pair of a flexlink:N plant, section 9), the resonances of "
+        "each output, and the metrics of a voltage step from the hanging rest; optionally "
         "write them as JSON and draw Bode, pole-zero and step-response figures.",
     )
     ana.set_defaults(handler=run, prog=ana.prog)
     add_params_arguments(ana)
+    add_plant_argument(ana)
     ana.add_argument("--step", type=float, default=1.0, metavar="VOLTS",
                      help="step height in V (default %(default)g)")
     ana.add_argument("--duration", type=float, metavar="S",
@@ -66,40 +69,43 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from .. import analysis
 
-    params, label, plant = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set, plant=args.plant)
     if not (math.isfinite(args.step) and args.step != 0):
         raise CommandError(f"--step must be a non-zero, finite number of volts, got {args.step:g}")
     if not 0 < args.settle_band < 1:
         raise CommandError(f"--settle-band must be a fraction between 0 and 1, got "
                            f"{args.settle_band:g}")
     gravity = not args.no_gravity
-    duration = (analysis.default_duration(params, gravity=gravity) if args.duration is None
-                else args.duration)
+    duration = (analysis.default_duration(params, gravity=gravity, plant=plant)
+                if args.duration is None else args.duration)
     record_length(duration, args.dt, args=args)
     targets = file_targets("analyze")
     json_path = plan_file(targets, args.json, "--json", force=args.force) if args.json else None
     plots = _plan_plots(args, targets) if args.plots else None
 
-    modal = sysid.modes(params, gravity=gravity)
+    modal = sysid.modes(params, gravity=gravity, plant=plant)
+    pairs = _pairs(modal)
+    held = _hub_held(plant, params)
     b_v, b_emf = sysid.motor_gains(params)
     speed_gain = float(b_v / (params.Beq + b_emf))
     critical = float(sysid.critical_voltage(params))
-    res = analysis.resonances(params, gravity=gravity)
+    res = analysis.resonances(params, gravity=gravity, plant=plant)
     try:
         step = analysis.step_response(params, volts=args.step, duration=duration, dt=args.dt,
                                       method=args.method, settle_band=args.settle_band,
-                                      max_samples=max_samples(args))
+                                      max_samples=max_samples(args), plant=plant)
     except sysid.SimulationError as err:
         raise CommandError(f"step simulation failed: {err}", status=1) from None
 
-    _print_analysis(label, gravity, modal, speed_gain, critical, res, step)
+    _print_analysis(label, gravity, modal, pairs, held, speed_gain, critical, res, step)
     document = {
-        "params": label, "gravity": gravity,
+        "params": label, "plant": plant.spec, "gravity": gravity,
         "poles": [[float(p.real), float(p.imag)] for p in modal.poles],
         "frequencies_hz": {"free_free": float(modal.free_free_hz),
                            "hub_fixed": float(modal.hub_fixed_hz),
                            "oscillatory": finite_or_none(float(modal.oscillatory_hz))},
         "damping_ratio": finite_or_none(float(modal.damping_ratio)),
+        "modes": pairs, "hub_held_hz": held,
         "dc_speed_gain": speed_gain,
         "critical_voltage": finite_or_none(critical),
         "resonances": {name: {"resonance_hz": r.resonance_hz.tolist(),
@@ -117,12 +123,12 @@ def run(args: argparse.Namespace) -> int:
 
         omega = 2 * np.pi * np.geomspace(0.1, 100.0, 800)
         linearisation = "hanging rest" if gravity else "g = 0"
-        bode = {f"{label} ({linearisation})": analysis.frequency_response(params, omega,
-                                                                          gravity=gravity)}
+        bode = {f"{label} ({linearisation})": analysis.frequency_response(
+            params, omega, gravity=gravity, plant=plant)}
         figures = {
             "bode.png": lambda path: plot_bode(bode, path, title=label),
             "pole_zero.png": lambda path: plot_pole_zero(
-                modal.poles, analysis.zeros(params, gravity=gravity), path,
+                modal.poles, analysis.zeros(params, gravity=gravity, plant=plant), path,
                 title=f"{label}: poles and zeros ({linearisation})"),
             "step.png": lambda path: plot_step(
                 step, path, title=f"{label}: {args.step:g} V step ({args.method})"),
@@ -152,7 +158,23 @@ def _plan_plots(args: argparse.Namespace, targets: outputs.FileTargets
             for name in PLOT_FILES}
 
 
-def _print_analysis(label, gravity, modal, speed_gain, critical, res, step) -> None:
+def _pairs(modal) -> list[dict]:
+    """Every oscillatory pole pair by rising frequency: ``frequency_hz`` |λ|/2π and
+    ``damping_ratio`` −Re λ/|λ|."""
+    return [{"frequency_hz": float(hz), "damping_ratio": float(zeta)}
+            for hz, zeta in zip(np.ravel(modal.pair_hz), np.ravel(modal.pair_damping),
+                                strict=True) if math.isfinite(float(hz))]
+
+
+def _hub_held(plant, params) -> list[float] | None:
+    """Each link mode's hub-held frequency √(Ks_i/Jl_i)/2π [Hz], for a plant that has them."""
+    if not hasattr(plant, "hub_held_hz"):
+        return None
+    return [float(f) for f in np.ravel(plant.hub_held_hz(params))]
+
+
+def _print_analysis(label, gravity, modal, pairs, held, speed_gain, critical, res, step
+                    ) -> None:
     where = "about the hanging rest" if gravity else "assuming g = 0"
     print(f"{label}: linear model {where}")
     print(f"  {'pole [1/s]':<28}{'f [Hz]':>10}{'zeta':>10}")
@@ -163,10 +185,12 @@ def _print_analysis(label, gravity, modal, speed_gain, critical, res, step) -> N
                 else f"{pole.real:.6g}")
         damping = f"{zeta:.5f}" if math.isfinite(zeta) else "-"
         print(f"  {text:<28}{hz:>10.5f}{damping:>10}")
-    oscillatory = (f"{float(modal.oscillatory_hz):.5f} Hz (zeta {float(modal.damping_ratio):.5f})"
-                   if math.isfinite(float(modal.oscillatory_hz)) else "none")
+    oscillatory = ", ".join(f"{p['frequency_hz']:.5f} Hz (zeta {p['damping_ratio']:.5f})"
+                            for p in pairs) or "none"
+    hub_held = (", ".join(f"{f:.5f}" for f in held) if held and len(held) > 1
+                else f"{float(modal.hub_fixed_hz):.5f}")
     print(f"  natural frequencies: free-free {float(modal.free_free_hz):.5f} Hz, hub held "
-          f"{float(modal.hub_fixed_hz):.5f} Hz, oscillatory pair {oscillatory}")
+          f"{hub_held} Hz, oscillatory pair{'s' if len(pairs) > 1 else ''} {oscillatory}")
     print(f"  steady hub speed gain bV/Beff = {speed_gain:.6g} rad/s per V")
     if math.isfinite(critical):
         print(f"  no static equilibrium above {critical:.6g} V (the arm goes over the top)")

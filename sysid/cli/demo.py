@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     target = plan_folder(args.out, "--out", force=args.force, command="demo")
     try:
         result = commit_folder(target, lambda staging: demo.run(
-            staging, progress=lambda line: print(line, flush=True), label=args.out))
+            staging, progress=lambda report: print(report.message, flush=True),
+            label=args.out))
     except FileNotFoundError as err:
         raise CommandError(str(err), status=1) from None
     except sysid.SimulationError as err:

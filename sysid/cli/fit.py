@@ -18,6 +18,7 @@ from ..simulate import METHODS
 from ._common import (
     CommandError,
     add_output_options,
+    add_plant_argument,
     commit_folder,
     max_samples,
     parameters,
@@ -41,7 +42,9 @@ def register(commands) -> None:
     fit.add_argument("--init", required=True, metavar="SET|PATH.json",
                      help="starting parameters: a named set or a JSON file")
     fit.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override starting parameters (SI)")
+                     help="override starting parameters (SI; any the plant reads, e.g. "
+                     "Ks2=…, u0=…, gs=…)")
+    add_plant_argument(fit)
     fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
                      help="comma-separated free parameters (default %(default)s)")
     fit.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
@@ -72,7 +75,7 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.min_fit) and args.min_fit <= 100):
         raise CommandError(f"--min-fit must be a FIT percentage <= 100, got {args.min_fit:g}")
-    params, label, plant = parameters(args.init, args.set, flag="--init")
+    params, label, plant = parameters(args.init, args.set, flag="--init", plant=args.plant)
     free = tuple(name.strip() for name in args.free.split(",") if name.strip())
     unknown = [name for name in free if name not in sysid.PARAM_NAMES]
     if unknown or not free:
@@ -97,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     samples = sum(len(r.t) for r in records)
     try:
         fit_checks.check_records(records, params, free=free, segment_duration=args.segment,
-                               max_samples=max_samples(args))
+                                 plant=plant, max_samples=max_samples(args))
     except sysid.SysidError as err:
         raise CommandError(str(err)) from None
     print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
@@ -105,8 +108,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = sysid.fit(records, params, free=free, bounds=bounds, method=args.method,
                            segment_duration=args.segment, continuity_weight=args.continuity,
-                           min_fit_percent=args.min_fit, progress=_show_progress)
-        comparison = (sysid.compare(checks, result.params, method=args.method)
+                           min_fit_percent=args.min_fit, plant=plant,
+                           progress=_show_progress)
+        comparison = (sysid.compare(checks, result.params, method=args.method, plant=plant)
                       if checks else None)
     except ValueError as err:
         raise CommandError(str(err)) from None
@@ -115,11 +119,11 @@ def run(args: argparse.Namespace) -> int:
     validation = None
     if comparison is not None:
         validation = {c: float(np.mean([f[c] for f in comparison.fit_percent]))
-                      for c in ("theta", "alpha")}
+                      for c in plant.measured}
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
     _print_fit_summary(result, validation)
-    _write_fit(target, result, records, validation, args, title=label)
+    _write_fit(target, result, records, validation, args, title=label, plant=plant)
     print(f"wrote {args.out}/result.json, params.json and fit.png")
     if result.verdict != "ok":
         print(f"verdict: SUSPECT ({'; '.join(result.suspect_reasons)}); exit status "
@@ -128,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _show_progress(report: sysid.FitProgress) -> None:
+def _show_progress(report: sysid.Progress) -> None:
     """One line on stderr per LM iteration and every 25 Adam steps."""
     if report.stage == "lm" or report.iteration % 25 == 0:
         stage = "Levenberg-Marquardt" if report.stage == "lm" else "Adam warm start"
@@ -187,10 +191,15 @@ def _fit_table(result, truth: dict[str, float] | None) -> str:
     return "\n".join(lines)
 
 
+_SYMBOLS = {"theta": "θ", "alpha": "α"}
+
+
 def _print_fit_summary(result, validation) -> None:
-    fits = "; ".join(f"θ {f['theta']:.2f} %, α {f['alpha']:.2f} %" for f in result.fit_percent)
-    print(f"FIT: {fits}" + (f" | validation: θ {validation['theta']:.2f} %, "
-                            f"α {validation['alpha']:.2f} %" if validation else ""))
+    def channels(scores: dict[str, float]) -> str:
+        return ", ".join(f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items())
+
+    fits = "; ".join(channels(f) for f in result.fit_percent)
+    print(f"FIT: {fits}" + (f" | validation: {channels(validation)}" if validation else ""))
     status = "converged" if result.converged else "NOT converged"
     print(f"{status} after {result.iterations} Levenberg-Marquardt iterations, "
           f"loss {result.loss:.6g}")
@@ -207,7 +216,7 @@ def _print_fit_summary(result, validation) -> None:
               f"{', '.join(combo)} (no interval is given for them)")
 
 
-def _write_fit(target, result, records, validation, args, *, title: str) -> None:
+def _write_fit(target, result, records, validation, args, *, title: str, plant) -> None:
     """Write the three files into a fresh folder beside ``--out``, then swap it in."""
     from ..plots import plot_fit
 
@@ -221,7 +230,8 @@ def _write_fit(target, result, records, validation, args, *, title: str) -> None
 
     def fill(folder: Path) -> None:
         (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
-        sysid.save_params(result.params, folder / "params.json")
-        plot_fit(records, result.states, folder / "fit.png", title=f"fit from {title}")
+        sysid.save_params(result.params, folder / "params.json", plant=result.plant)
+        predicted = [np.asarray(plant.outputs(result.params, x)) for x in result.states]
+        plot_fit(records, predicted, folder / "fit.png", title=f"fit from {title}")
 
     commit_folder(target, fill)

@@ -1,4 +1,5 @@
-"""``sysid shape``: an input shaper for a given mode or a parameter set's arm mode."""
+"""``sysid shape``: an input shaper for a given mode or for every oscillatory mode of a
+parameter set's plant (the arm mode of ``flexjoint``, the N link modes of ``flexlink:N``)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from ._common import (
     CommandError,
     add_output_options,
     add_params_arguments,
+    add_plant_argument,
     check_positive,
     commit_files,
     json_and_plot_paths,
@@ -28,21 +30,24 @@ def register(commands) -> None:
         "damped EI and 2-hump EI (ei, ei2), the unity-magnitude UM-ZV (umzv, negative "
         "impulses), the gradient design with the least worst-case residual vibration over "
         "+-BAND of wn within --max-duration (robust), or the shortest shaper with V <= "
-        "--vtol over +-BAND (si). With --params the mode is the least-damped oscillatory "
-        "pole pair of the linear model about the hanging rest (the arm mode).",
+        "--vtol over +-BAND (si). With --params the modes are the oscillatory pole pairs of "
+        "the plant's linear model about the hanging rest: the arm mode of flexjoint, the N "
+        "link modes of --plant flexlink:N (zv ... umzv then convolve one shaper per mode; "
+        "robust and si take the worst case over every mode's band).",
     )
     shp.set_defaults(handler=run, prog=shp.prog)
     shp.add_argument("--wn", type=float, metavar="RAD_S", help="natural frequency in rad/s")
     shp.add_argument("--zeta", type=float, metavar="Z", help="damping ratio, 0 <= Z < 1")
     add_params_arguments(shp, required=False)
+    add_plant_argument(shp)
     shp.add_argument("--kind", required=True,
                      choices=("zv", "zvd", "zvdd", "ei", "ei2", "umzv", "robust", "si"))
     shp.add_argument("--band", type=float, default=0.2, metavar="FRACTION",
                      help="plant frequencies within +-FRACTION of wn: the design band of "
                      "robust and si, and where vmax_band is measured (default %(default)g)")
     shp.add_argument("--max-duration", type=float, metavar="TD",
-                     help="robust: longest shaper in damped periods Td (default 1); si: a "
-                     "cap on the duration (default 6 Td)")
+                     help="robust: longest shaper in damped periods Td of the slowest mode "
+                     "(default 1); si: a cap on the duration (default 6 Td)")
     shp.add_argument("--vtol", type=float, default=0.05, metavar="FRACTION",
                      help="vibration tolerance of ei, ei2, si and of the insensitivity "
                      "(default %(default)g)")
@@ -60,16 +65,21 @@ def run(args: argparse.Namespace) -> int:
     if args.params is not None:
         if args.wn is not None or args.zeta is not None:
             raise CommandError("give either --wn and --zeta, or --params, not both")
-        params, label, plant = parameters(args.params, args.set)
+        params, label, plant = parameters(args.params, args.set, plant=args.plant)
         try:
-            wn, zeta = (float(v) for v in shaping.arm_mode(params))
+            wns, zetas = (np.asarray(v, dtype=float).ravel()
+                          for v in shaping.oscillatory_modes(params, plant=plant))
         except ValueError as err:
             raise CommandError(f"--params {args.params}: {err}") from None
         source = (f"{label}: the arm mode (least-damped oscillatory pole pair of the linear "
-                  "model about the hanging rest)")
+                  "model about the hanging rest)" if wns.size == 1 else
+                  f"{label}, plant {plant.spec}: the {wns.size} oscillatory pole pairs of the "
+                  "linear model about the hanging rest")
     else:
         if args.set:
             raise CommandError("--set needs --params")
+        if args.plant is not None:
+            raise CommandError("--plant needs --params")
         if args.wn is None or args.zeta is None:
             raise CommandError("give the mode as --wn RAD_S --zeta Z, or --params NAME|PATH")
         wn, zeta = args.wn, args.zeta
@@ -77,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"--wn must be a positive, finite number of rad/s, got {wn:g}")
         if not (math.isfinite(zeta) and 0 <= zeta < 1):
             raise CommandError(f"--zeta must be a damping ratio 0 <= Z < 1, got {zeta:g}")
+        wns, zetas = np.array([wn]), np.array([zeta])
         source = "given"
+    wn, zeta = float(wns[0]), float(zetas[0])  # the slowest mode: the unit of Td
     if not (math.isfinite(args.band) and 0 < args.band < 1):
         raise CommandError(f"--band must be a fraction between 0 and 1, got {args.band:g}")
     if not (math.isfinite(args.vtol) and 0 < args.vtol < 1):
@@ -97,18 +109,16 @@ def run(args: argparse.Namespace) -> int:
     period = shaping.damped_period(wn, zeta)
     design = None
     try:
-        if args.kind in ("zv", "zvd", "zvdd", "umzv"):
-            shaper = getattr(shaping, args.kind)(wn, zeta)
-        elif args.kind in ("ei", "ei2"):
-            shaper = getattr(shaping, args.kind)(wn, zeta, vtol=args.vtol)
+        if args.kind in ("zv", "zvd", "zvdd", "umzv", "ei", "ei2"):
+            shaper = shaping.multimode(wns, zetas, kind=args.kind, vtol=args.vtol)
         elif args.kind == "robust":
             td = 1.0 if args.max_duration is None else args.max_duration
-            design = shaping.design(wn, zeta, max_duration=td * period, band=args.band,
+            design = shaping.design(wns, zetas, max_duration=td * period, band=args.band,
                                     dt=args.dt)
             shaper = design.shaper
         else:
             cap = None if args.max_duration is None else args.max_duration * period
-            design = shaping.shortest(wn, zeta, band=args.band, vtol=args.vtol,
+            design = shaping.shortest(wns, zetas, band=args.band, vtol=args.vtol,
                                       max_duration=cap, dt=args.dt)
             shaper = design.shaper
     except ValueError as err:
@@ -116,22 +126,38 @@ def run(args: argparse.Namespace) -> int:
     except shaping.ShapingError as err:
         raise CommandError(f"--kind {args.kind}: the design failed: {err}", status=1) from None
 
-    vmax_band, _ = shaping.worst_vibration(shaper, wn, zeta, band=args.band)
-    insens = shaping.insensitivity(shaper, wn, zeta, vtol=args.vtol)
-    excites = shaping.excitation(shaper, wn, zeta)
+    vmax_band, _ = shaping.worst_vibration(shaper, wns, zetas, band=args.band)
+    modes = [{"wn": float(w), "zeta": float(z), "hz": float(w) / (2 * math.pi),
+              "td": shaping.damped_period(float(w), float(z)),
+              "vmax_band": shaping.worst_vibration(shaper, float(w), float(z),
+                                                   band=args.band)[0],
+              "insensitivity": shaping.insensitivity(shaper, float(w), float(z),
+                                                     vtol=args.vtol)}
+             for w, z in zip(wns, zetas, strict=True)]
+    insens = modes[0]["insensitivity"]
+    excites = shaping.excitation(shaper, float(wns[-1]), float(zetas[-1]))  # above the fastest
     duration = float(shaper.duration)
     amplitudes = [float(a) for a in np.asarray(shaper.amplitudes)]
     times = [float(t) for t in np.asarray(shaper.times)]
-    print(f"mode: wn = {wn:.6g} rad/s ({wn / (2 * math.pi):.6g} Hz), zeta = {zeta:.6g}, "
-          f"Td = {period:.6g} s ({source})")
+    for i, m in enumerate(modes):
+        name = "mode" if len(modes) == 1 else f"mode {i + 1}"
+        print(f"{name}: wn = {m['wn']:.6g} rad/s ({m['hz']:.6g} Hz), zeta = {m['zeta']:.6g}, "
+              f"Td = {m['td']:.6g} s" + (f" ({source})" if i == 0 else ""))
     print(f"{args.kind}: {len(amplitudes)} impulses, duration {duration:.6g} s = "
           f"{duration / period:.4f} Td")
     for a, t in zip(amplitudes, times, strict=True):
         print(f"  A = {a:+.6f} at t = {t:.6f} s ({t / period:.4f} Td)")
-    print(f"worst-case V over +-{100 * args.band:g} % of wn: {100 * vmax_band:.4f} %; "
-          f"insensitivity I({100 * args.vtol:g} %) = {insens:.5f}")
+    if len(modes) == 1:
+        print(f"worst-case V over +-{100 * args.band:g} % of wn: {100 * vmax_band:.4f} %; "
+              f"insensitivity I({100 * args.vtol:g} %) = {insens:.5f}")
+    else:
+        print(f"worst-case V over +-{100 * args.band:g} % of every mode's wn: "
+              f"{100 * vmax_band:.4f} %; per mode " + ", ".join(
+                  f"{100 * m['vmax_band']:.4f} % (I({100 * args.vtol:g} %) = "
+                  f"{m['insensitivity']:.5f})" for m in modes))
     low, high = excites.step_range
-    print(f"a shaped unit step stays within [{low:.4g}, {high:.4g}]; worst V over 2-6 wn: "
+    print(f"a shaped unit step stays within [{low:.4g}, {high:.4g}]; worst V over 2-6 wn"
+          f"{'' if len(modes) == 1 else ' of the fastest mode'}: "
           f"{100 * excites.high_frequency_v:.1f} % of an unshaped step's"
           + (" (negative impulses: the command reverses and excites higher modes more)"
              if min(amplitudes) < 0 else ""))
@@ -144,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
                 "vtol": args.vtol, "duration_td": duration / period, "mode_source": source,
                 "excitation": {"step_range": list(excites.step_range),
                                "high_frequency_v": excites.high_frequency_v},
-                "dt": args.dt, "sysid_version": sysid.__version__}
+                "dt": args.dt, "modes": modes, "sysid_version": sysid.__version__}
     if design is not None:
         document["design_seconds"] = design.elapsed_s
     writers = {} if json_path is None else {json_path: json_writer(document)}

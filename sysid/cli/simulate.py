@@ -28,16 +28,32 @@ from ._common import (
     voltage,
 )
 
-CSV_COLUMNS: tuple[str, ...] = ("t", "u", "theta", "alpha", "theta_dot", "alpha_dot", "tip")
-"""Columns of the ``simulate`` output file, in order."""
+
+def csv_columns(plant: sysid.Plant) -> tuple[str, ...]:
+    """Columns of the ``simulate`` output file: t, u, the outputs θ, α (as its gauge reads
+    it) and the tip, then one per state of the plant not already among them. For
+    ``flexjoint``: t,u,theta,alpha,theta_dot,alpha_dot,tip (the historical order)."""
+    if plant.spec == "flexjoint":
+        return ("t", "u", "theta", "alpha", "theta_dot", "alpha_dot", "tip")
+    outputs = plant.output_names
+    return ("t", "u", *outputs, *(name for name in plant.state_names if name not in outputs))
+
+
+def csv_table(plant: sysid.Plant, trajectory: Trajectory) -> np.ndarray:
+    """The rows (N, len(columns)) of :func:`csv_columns` for one simulated record."""
+    columns = csv_columns(plant)[2:]
+    values = [np.asarray(trajectory.output(name)) if name in plant.output_names
+              else np.asarray(trajectory.state(name)) for name in columns]
+    return np.column_stack([np.asarray(trajectory.t), np.asarray(trajectory.u), *values])
 
 
 def register(commands) -> None:
     sim = commands.add_parser(
         "simulate", help="simulate a voltage record and write the states as CSV",
-        description="Simulate a voltage record and write t,u,theta,alpha,theta_dot,alpha_dot,tip "
-        "(SI units) as CSV. Row k holds t_k = k*dt, the voltage held on [t_k, t_k+1) and the "
-        "state at t_k.",
+        description="Simulate a voltage record and write t,u,theta,alpha,tip and the states "
+        "(SI units) as CSV: for flexjoint t,u,theta,alpha,theta_dot,alpha_dot,tip; for "
+        "flexlink:N the outputs then theta,alpha1..alphaN and their rates. Row k holds "
+        "t_k = k*dt, the voltage held on [t_k, t_k+1) and the state at t_k.",
     )
     sim.set_defaults(handler=run_simulate, prog=sim.prog)
     add_model_arguments(sim)
@@ -80,9 +96,9 @@ def _input_files(spec: str) -> list[str]:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    n, dt = record_length(args.duration, args.dt, args=args)
-    x0 = initial_state(args.x0)
-    params, label, plant = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    n, dt = record_length(args.duration, args.dt, args=args, states=plant.n_states)
+    x0 = initial_state(args.x0, plant)
     targets = file_targets("simulate")
     inputs = _input_files(args.input)
     out = plan_file(targets, args.out, "--out", force=args.force, inputs=inputs)
@@ -90,17 +106,14 @@ def run_simulate(args: argparse.Namespace) -> int:
             if args.plot else None)
     u = voltage(args.input, n, dt, args=args)
 
-    x = _run(params, u, dt=dt, x0=x0, method=args.method)
-    t = dt * np.arange(n)
-    table = np.column_stack([t, u, x, x[:, 0] + x[:, 1]])
+    trajectory = _run(params, u, dt=dt, x0=x0, method=args.method, plant=plant)
+    table = csv_table(plant, trajectory)
     title = f"{label}: {args.input}, {args.method}, dt = {dt * 1e3:g} ms"
-    writers = {out: lambda tmp: data.write_csv(tmp, CSV_COLUMNS, table)}
+    writers = {out: lambda tmp: data.write_csv(tmp, csv_columns(plant), table)}
     if plot is not None:
         def draw(tmp: Path) -> None:
             from ..plots import plot_trajectory  # matplotlib only when a plot is asked for
 
-            trajectory = Trajectory(t=table[:, 0], u=table[:, 1], x=table[:, 2:6],
-                                    output_matrix=sysid.plants.FLEXJOINT.output_matrix(params))
             plot_trajectory(trajectory, tmp, title=title)
         writers[plot] = draw
     commit_files(targets, writers)
@@ -108,15 +121,21 @@ def run_simulate(args: argparse.Namespace) -> int:
     written = f"wrote {n} rows to {args.out}"
     if plot is not None:
         written += f" and a plot to {args.plot}"
-    print(f"{written} ({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
+    structure = "" if plant.spec == "flexjoint" else f"{plant.spec}, "
+    print(f"{written} ({label}, {structure}{args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
     return 0
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    n, dt = record_length(args.duration, args.dt, args=args)
+    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    n, dt = record_length(args.duration, args.dt, args=args, states=plant.n_states)
     _check_sensor_options(args, n)
-    x0 = initial_state(args.x0)
-    params, label, plant = parameters(args.params, args.set)
+    x0 = initial_state(args.x0, plant)
+    if args.delay:
+        if params.delay:
+            raise CommandError(f"--delay {args.delay}: the parameters already give a delay of "
+                               f"{params.delay} samples (give one or the other)")
+        params = params.replace(delay=args.delay)
     targets = file_targets("synth")
     inputs = _input_files(args.input)
     out = plan_file(targets, args.out, "--out", force=args.force, inputs=inputs)
@@ -127,7 +146,7 @@ def run_synth(args: argparse.Namespace) -> int:
     try:
         log = data.synthesize(params, commanded, dt=dt, x0=x0, method=args.method,
                               noise=args.noise, quantize=args.quantize,
-                              saturate=args.saturate, delay=args.delay, seed=args.seed)
+                              saturate=args.saturate, seed=args.seed, plant=plant)
     except sysid.SimulationError as err:
         raise CommandError(f"simulation failed: {err}", status=1) from None
     for name in ("theta", "alpha"):
@@ -137,11 +156,13 @@ def run_synth(args: argparse.Namespace) -> int:
                                f"from row {bad[0] + 1} on (the noise overflows float64); "
                                "nothing was written")
     document = {
-        "params": params.to_dict(), "source": "sysid synth", "sysid_version": sysid.__version__,
+        "params": {k: v for k, v in params.to_dict().items() if k != "delay"},
+        **({} if plant.spec == "flexjoint" else {"plant": plant.spec}),
+        "source": "sysid synth", "sysid_version": sysid.__version__,
         "params_label": label, "input": args.input, "duration": args.duration, "dt": dt,
-        "method": args.method, "x0": [0.0] * 4 if x0 is None else x0.tolist(),
+        "method": args.method, "x0": [0.0] * plant.n_states if x0 is None else x0.tolist(),
         "noise": args.noise, "quantize": args.quantize, "saturate": args.saturate,
-        "delay": args.delay, "seed": args.seed,
+        "delay": params.delay, "seed": args.seed,
     }
     plain = dataclasses.replace(log, metadata={})
     commit_files(targets, {
@@ -171,9 +192,9 @@ def _check_sensor_options(args: argparse.Namespace, n: int) -> None:
 
 
 def _run(params: sysid.Params, u: np.ndarray, *, dt: float, x0: np.ndarray | None,
-         method: str) -> np.ndarray:
-    """States (N, 4) of the simulation; a solver failure becomes a CommandError (status 1)."""
+         method: str, plant: sysid.Plant) -> Trajectory:
+    """The simulated record; a solver failure becomes a CommandError (status 1)."""
     try:
-        return np.asarray(sysid.simulate(params, u, dt=dt, x0=x0, method=method).x)
+        return sysid.simulate(params, u, dt=dt, x0=x0, method=method, plant=plant)
     except sysid.SimulationError as err:
         raise CommandError(f"simulation failed: {err}", status=1) from None

@@ -16,6 +16,7 @@ from ._common import (
     CommandError,
     add_output_options,
     add_params_arguments,
+    add_plant_argument,
     check_positive,
     check_work,
     commit_files,
@@ -33,10 +34,13 @@ def register(commands) -> None:
         "hub step, on the loop as the rig runs it (sampled, zero-order hold, clipped "
         "voltage), with max |alpha|, tip overshoot and a stability margin as constraints; "
         "with --robust, for every sample of a parameter grid at once. Prints the design "
-        "against the LQR baseline (Q = diag(170, 50, 0.2, 2), R = 1).",
+        "against the LQR baseline (Q = diag(170, 50, 0.2, 2), R = 1 for the flexible joint; "
+        "for flexlink:N 170 on theta, 50 on each alpha_i, 0.2 on theta_dot, 2 on each "
+        "alpha_i_dot).",
     )
     tun.set_defaults(handler=run, prog=tun.prog)
     add_params_arguments(tun)
+    add_plant_argument(tun)
     tun.add_argument("--step-deg", type=float, default=20.0, metavar="DEG",
                      help="hub reference step in degrees (default %(default)g)")
     tun.add_argument("--dt", type=float, default=0.002, metavar="S",
@@ -89,7 +93,7 @@ def _spreads(text: str) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from .. import shaping
 
-    params, label, plant = parameters(args.params, args.set)
+    params, label, plant = parameters(args.params, args.set, plant=args.plant)
     if not (math.isfinite(args.step_deg) and args.step_deg != 0):
         raise CommandError(f"--step-deg must be a non-zero, finite number of degrees, got "
                            f"{args.step_deg:g}")
@@ -106,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--robust {args.robust}: a grid of 3^{len(spreads)} = {plants} "
                            f"plants is past the ceiling of {limits.MAX_GRID_PLANTS} (vary at "
                            f"most {int(math.log(limits.MAX_GRID_PLANTS, 3))} parameters)")
-    states = 4 if args.velocity == "exact" else 6  # the dirty derivative's filter states
+    states = plant.n_states + (0 if args.velocity == "exact"  # + the dirty derivative's
+                               else 2 * len(plant.measured))  # filter states
     check_work(args.horizon / args.dt * plants * states, args=args,
                argument="--horizon, --dt or --robust",
                what=f"a {args.horizon:g} s loop at {args.dt:g} s over {plants} plant(s)")
@@ -116,11 +121,11 @@ def run(args: argparse.Namespace) -> int:
         samples = control.grid_samples(params, spreads) if spreads else None
     except sysid.ArgumentError as err:
         raise CommandError(f"--robust {args.robust}: {err}") from None
-    k_lqr = control.lqr(params)
+    k_lqr = control.lqr(params, plant=plant)
     shaper = None
     if args.shaper != "none":
         try:
-            wn, zeta = control.loop_mode(params, k_lqr)
+            wn, zeta = control.loop_mode(params, k_lqr, plant=plant)
         except ValueError as err:
             raise CommandError(f"--shaper {args.shaper}: {err} (use --shaper none)",
                                status=1) from None
@@ -129,19 +134,18 @@ def run(args: argparse.Namespace) -> int:
         shaper = make(wn, zeta)
     step = math.radians(args.step_deg)
 
-    def show(report):
-        state = "met" if report["met"] else "missed"
-        print(f"  settling target {report['target']:.4f} s {state} (measured "
-              f"{report['settling']:.4f} s, {report['evaluations']} evaluations)",
-              file=sys.stderr, flush=True)
+    def show(report: sysid.Progress) -> None:
+        print(f"  {report.message}", file=sys.stderr, flush=True)
 
     where = f"over the {plants} samples of {args.robust}" if spreads else "on the nominal model"
-    print(f"tuning {label} {where}: {args.step_deg:g} deg step, dt = {args.dt:g} s, "
+    structure = "" if plant.spec == "flexjoint" else f" ({plant.spec})"
+    print(f"tuning {label}{structure} {where}: {args.step_deg:g} deg step, dt = {args.dt:g} s, "
           f"|u| <= {args.vmax:g} V, |alpha| <= {args.max_alpha_deg:g} deg, overshoot <= "
           f"{args.max_overshoot_pct:g} %", file=sys.stderr, flush=True)
     try:
-        result = control.tune(params, samples=samples, step=step, dt=args.dt, vmax=args.vmax,
-                              horizon=args.horizon, max_alpha_deg=args.max_alpha_deg,
+        result = control.tune(params, plant=plant, samples=samples, step=step, dt=args.dt,
+                              vmax=args.vmax, horizon=args.horizon,
+                              max_alpha_deg=args.max_alpha_deg,
                               max_overshoot_pct=args.max_overshoot_pct,
                               velocity=args.velocity, method=args.method, shaper=shaper,
                               co_design=args.shaper == "robust", progress=show,
@@ -152,23 +156,7 @@ def run(args: argparse.Namespace) -> int:
     base_label = "LQR" if shaper is None else "LQR + " + ("zv" if args.shaper == "robust"
                                                           else args.shaper)
     _print_tuning(result, spreads is not None, base_label)
-    document = {
-        "K": [float(v) for v in result.gains], "law": "u = K (x_ref - x)",
-        "dt": args.dt, "vmax": args.vmax,
-        "shaper": None if result.shaper is None else result.shaper.to_dict(),
-        "metrics": result.metrics.to_dict(),
-        "worst_case": None if result.worst_case is None else result.worst_case.to_dict(),
-        "baseline_lqr": {"K": [float(v) for v in result.baseline_gains],
-                         "shaper": None if shaper is None else shaper.to_dict(),
-                         "metrics": result.baseline_metrics.to_dict(),
-                         "worst_case": None if result.baseline_worst_case is None
-                         else result.baseline_worst_case.to_dict()},
-        "feasible": result.feasible, "step_deg": args.step_deg, "velocity": args.velocity,
-        "method": args.method,
-        "robust": spreads, "limits": {"max_alpha_deg": args.max_alpha_deg,
-                                      "max_overshoot_pct": args.max_overshoot_pct},
-        "params": label, "seconds": result.seconds, "sysid_version": sysid.__version__,
-    }
+    document = result.to_dict(params=label, robust=spreads)
     writers = {} if json_path is None else {json_path: json_writer(document)}
     if plot_path is not None:
         from ..plots import plot_closed_loop
@@ -178,8 +166,9 @@ def run(args: argparse.Namespace) -> int:
             name: control.closed_loop(
                 evaluate, gains,
                 control.step_reference(step, args.horizon, args.dt, shaper=sh,
-                                       max_samples=max_samples(args)),
-                dt=args.dt, vmax=args.vmax, velocity=args.velocity, method=args.method)
+                                       max_samples=max_samples(args), plant=plant),
+                plant=plant, dt=args.dt, vmax=args.vmax, velocity=args.velocity,
+                method=args.method)
             for name, gains, sh in (("LQR", result.baseline_gains, shaper),
                                     ("tuned", result.gains, result.shaper))}
         writers[plot_path] = lambda tmp: plot_closed_loop(

@@ -114,6 +114,13 @@ class Plant(eqx.Module):
         """How many lightly damped pole pairs the structure has (its flexible modes)."""
         return 0
 
+    @property
+    def higher_mode_parameters(self) -> tuple[tuple[str, ...], ...]:
+        """Per flexible mode beyond the first, the parameters only that mode uses, the first
+        of which sets its frequency as √p; :func:`sysid.fit` first fits without them, then
+        searches each such mode's frequency (its ``mode_search``). None by default."""
+        return ()
+
     def check_params(self, params: Params, *, source: str = "params") -> None:
         """Raise :class:`~sysid.ParamsError` when a field this plant reads is absent."""
         for name in self.param_names:

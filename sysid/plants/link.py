@@ -103,6 +103,11 @@ class FlexLink(Plant):
         return self.modes
 
     @property
+    def higher_mode_parameters(self) -> tuple[tuple[str, ...], ...]:
+        """(Ks_i, Jl_i, Bl_i, c_i) of each mode i = 2 … N."""
+        return tuple((f"Ks{i}", f"Jl{i}", f"Bl{i}", f"c{i}") for i in range(2, self.modes + 1))
+
+    @property
     def param_names(self) -> tuple[str, ...]:
         names = ["Jh", "Beq", "Km", "Kt", "Kg", "Rm", "eta_g", "eta_m", "m", "h", "g", "Tc",
                  "u0", "delay", "gs"]

@@ -17,14 +17,15 @@ from jax.typing import ArrayLike
 from ..errors import ArgumentError
 from ..errors import ShapingError as ShapingError
 from ..params import Params
-from ._plant import arm_mode
+from ..plants import Plant
+from ._plant import oscillatory_modes
 from ._shapers import DEFAULT_VTOL, Shaper, _check_shaper, _check_vtol
 from ._vibration import (
     _PCT2,
     _Bands,
     _check_band,
     _check_duration,
-    _modes_from,
+    _mode_bands,
     _pad,
     _v2_jac,
     _v2_only,
@@ -374,7 +375,9 @@ def design(wn: ArrayLike, zeta: ArrayLike = 0.0, *, max_duration: float, band: f
     """The shaper of duration ≤ ``max_duration`` [s] minimising the worst-case V over bands.
 
     Each mode (``wn`` [rad/s], ``zeta``; scalars or arrays that broadcast, several modes for
-    multi-mode shaping) contributes the band ω ∈ [1 − band, 1 + band]·ωn at its ζ. Solved as
+    multi-mode shaping, e.g. :func:`oscillatory_modes` of a ``flexlink:2`` set) contributes
+    the band ω ∈ [1 − band, 1 + band]·ωn at its ζ (``band`` one fraction, or one per mode),
+    and the worst V over all of them is minimised. Solved as
     the epigraph problem min u s.t. V(ω_k, ζ_k)² ≤ u, ΣA = 1, 0 ≤ A ≤ 1 (``negative``: |A| ≤
     ``amplitude_bound``), t₁ = 0 ≤ t₂ ≤ … ≤ tₙ ≤ ``max_duration``, by SLSQP with jax
     Jacobians; the active frequencies k are exchanged until the band's true maximum (a fine
@@ -394,41 +397,43 @@ def design(wn: ArrayLike, zeta: ArrayLike = 0.0, *, max_duration: float, band: f
     split linearly onto them, and the amplitudes over these fixed times are re-optimised by the
     same epigraph problem (convex in A), so the grid shaper is the best on those samples.
     """
-    wn_a, zeta_a = _modes_from(wn, zeta)
-    b = _check_band(band)
+    bands, wn_a, zeta_a, label = _mode_bands(wn, zeta, band)
     duration = _check_duration(max_duration)
     opts = _options(negative, amplitude_bound, n_impulses, starts, seed, initial, dt)
-    bands = _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a)
-    return _minimax_design(bands, wn_a, zeta_a, duration, opts, f"minimax±{b:g}")
+    return _minimax_design(bands, wn_a, zeta_a, duration, opts, f"minimax±{label}")
 
 
 def robust(modes: Params | ArrayLike, zeta: ArrayLike | None = None, *, max_duration: float,
            band: float = 0.0, n_impulses: int | Sequence[int] | None = None,
            negative: bool = False, amplitude_bound: float = 1.0, dt: float | None = None,
            starts: int = 2, seed: int = 0,
-           initial: Shaper | Sequence[Shaper] | None = None) -> ShaperDesign:
-    """The shaper of duration ≤ ``max_duration`` minimising the worst V over sampled modes.
+           initial: Shaper | Sequence[Shaper] | None = None,
+           plant: str | Plant | None = None) -> ShaperDesign:
+    """The shaper of duration ≤ ``max_duration`` [s] minimising the worst V over sampled
+    modes.
 
-    ``modes`` is a batched :class:`~sysid.params.Params` (e.g. from :func:`draw_params`;
-    its arm modes come from :func:`arm_mode`) or natural frequencies ωn (M,) [rad/s] with
-    damping ratios ``zeta`` (M,). With ``band`` > 0 each sample also covers ±band of its ωn.
-    Otherwise as :func:`design` (the same epigraph/exchange solve, counts and ``dt``).
+    ``modes`` is a (batched) :class:`~sysid.params.Params` (e.g. from :func:`draw_params`)
+    of ``plant`` (default ``flexjoint``): every oscillatory mode of every sample, from
+    :func:`oscillatory_modes` (M samples × K modes: both link modes of ``flexlink:2``), is a
+    design point; or natural frequencies ωn (M,) [rad/s] with damping ratios ``zeta`` (M,).
+    With ``band`` > 0 each point also covers ±band of its ωn. Otherwise as :func:`design`
+    (the same epigraph/exchange solve, counts and ``dt``).
     """
     if isinstance(modes, Params):
         if zeta is not None:
             raise ArgumentError("zeta is taken from the parameter samples; do not pass it",
                                 argument="zeta")
-        wn_a, zeta_a = arm_mode(modes)
+        wn_a, zeta_a = oscillatory_modes(modes, plant=plant)
+    elif plant is not None:
+        raise ArgumentError("plant= applies when modes is a Params", argument="plant")
     else:
         if zeta is None:
             raise ArgumentError("robust needs zeta with natural frequencies (or pass Params)",
                                 argument="zeta")
         wn_a, zeta_a = np.asarray(modes, dtype=float), np.asarray(zeta, dtype=float)
-    wn_a, zeta_a = _modes_from(wn_a, zeta_a)
-    b = _check_band(band, allow_zero=True)
+    bands, wn_a, zeta_a, _ = _mode_bands(wn_a, zeta_a, band, allow_zero=True)
     duration = _check_duration(max_duration)
     opts = _options(negative, amplitude_bound, n_impulses, starts, seed, initial, dt)
-    bands = _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a)
     return _minimax_design(bands, wn_a, zeta_a, duration, opts, f"robust{len(wn_a)}")
 
 
@@ -451,14 +456,12 @@ def shortest(wn: ArrayLike, zeta: ArrayLike = 0.0, *, band: float,
     the amplitudes re-optimised (minimax), and the last sample moved one step later until the
     worst case is within ``vtol``.
     """
-    wn_a, zeta_a = _modes_from(wn, zeta)
-    b = _check_band(band)
+    bands, wn_a, zeta_a, label = _mode_bands(wn, zeta, band)
     v = _check_vtol(vtol)
     opts = _options(negative, amplitude_bound, n_impulses, starts, seed, None, dt)
     started = time.perf_counter()
     periods = 2 * np.pi / (wn_a * np.sqrt(1 - zeta_a**2))
     cap = 6 * float(periods.max()) if max_duration is None else _check_duration(max_duration)
-    bands = _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a)
     rng = np.random.default_rng(opts.seed)
     tol = v * v * _PCT2 * (1 + 1e-6)
     best, runs, iterations = None, 0, 0
@@ -478,7 +481,7 @@ def shortest(wn: ArrayLike, zeta: ArrayLike = 0.0, *, band: float,
             break
     if best is None:
         reach = _minimax_design(bands, wn_a, zeta_a, cap, opts, "")
-        raise ArgumentError(f"no shaper of duration ≤ {cap:.6g} s keeps V ≤ {v:g} over ±{b:g} "
+        raise ArgumentError(f"no shaper of duration ≤ {cap:.6g} s keeps V ≤ {v:g} over ±{label} "
                             f"of the given modes (the best within it reaches "
                             f"{100 * reach.max_vibration:.4g} %): raise max_duration",
                             argument="max_duration")
@@ -501,4 +504,4 @@ def shortest(wn: ArrayLike, zeta: ArrayLike = 0.0, *, band: float,
         else:
             raise ShapingError("could not place the shortest shaper on the dt grid")
     return _final(bands, _tidy(best.a, best.t), best, runs, iterations, started,
-                  f"SI{2 * b:g}")
+                  "SI" + "/".join(f"{2 * x:g}" for x in np.atleast_1d(_check_band(band))))

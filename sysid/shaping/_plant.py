@@ -17,29 +17,53 @@ from jax.typing import ArrayLike
 from ..errors import ArgumentError
 from ..errors import ShapingError as ShapingError
 from ..limits import MAX_STATE_SAMPLES, check_work
-from ..model import least_damped_pair
 from ..model import modes as _model_modes
+from ..model import pair_damping
 from ..params import PARAM_NAMES, Params
+from ..plants import Plant, get_plant
 from ..simulate import Trajectory, check_dt, simulate
 from ._shapers import Shaper, _check_shaper, _is_traced
 from ._vibration import _check_duration
 
 
-def arm_mode(params: Params, *, gravity: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(ωn [rad/s], ζ) of the arm's lightly damped pole pair of the linear model.
+def oscillatory_modes(params: Params, *, gravity: bool = True,
+                      plant: str | Plant | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(ωn [rad/s], ζ) of every oscillatory pole pair of the plant's linear model, by rising
+    frequency: each of shape (..., K), the parameter batch's shape then K pairs (1 for
+    ``flexjoint``, N for ``flexlink:N``; default plant ``flexjoint``).
 
-    From :func:`sysid.model.modes` (the least-damped complex pair of
-    :func:`~sysid.model.linear_model`): ωn = 2π·``oscillatory_hz``, ζ = ``damping_ratio``.
-    A batched ``params`` (e.g. :func:`draw_params`) gives arrays of its batch shape. Raises
-    ValueError where the model has no oscillatory pair.
+    From :func:`sysid.model.modes`: ωn = 2π·``pair_hz``, ζ = ``pair_damping`` (the complex
+    pole pairs of :func:`~sysid.model.linear_model` about the rest state, ``gravity`` as
+    there). These are the modes a multi-mode shaper (:func:`multimode`, :func:`design` with
+    the arrays) is designed for. Raises ValueError where the model has no oscillatory pair,
+    or where parameter sets of one batch have different numbers of them.
     """
-    m = _model_modes(params, gravity=gravity)
-    wn = 2 * np.pi * np.asarray(m.oscillatory_hz, dtype=float)
-    zeta = np.asarray(m.damping_ratio, dtype=float)
-    if np.any(~np.isfinite(wn)) or np.any(~np.isfinite(zeta)):
+    m = _model_modes(params, gravity=gravity, plant=plant)
+    wn = 2 * np.pi * np.asarray(m.pair_hz, dtype=float)
+    zeta = np.asarray(m.pair_damping, dtype=float)
+    found = np.isfinite(wn) & np.isfinite(zeta)
+    if not np.all(np.any(found, axis=-1)):
         raise ArgumentError("the linear model has no oscillatory pole pair for some parameter "
                             "sets (overdamped arm)", argument="params")
-    return wn, zeta
+    count = int(np.max(np.sum(found, axis=-1)))
+    if not np.all(found[..., :count]):
+        raise ArgumentError("the parameter sets have different numbers of oscillatory pole "
+                            "pairs (some modes overdamped)", argument="params")
+    return wn[..., :count], zeta[..., :count]
+
+
+def arm_mode(params: Params, *, gravity: bool = True,
+             plant: str | Plant | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(ωn [rad/s], ζ) of the least-damped of :func:`oscillatory_modes`: the arm mode of
+    ``flexjoint`` (its only pair), the shape of the parameter batch.
+
+    The same pair as :func:`sysid.model.modes`' ``oscillatory_hz`` and ``damping_ratio``. A
+    multi-mode plant (``flexlink:N``) has N such pairs; shape for all of them with
+    :func:`oscillatory_modes`. Raises ValueError where the model has no oscillatory pair.
+    """
+    wn, zeta = oscillatory_modes(params, gravity=gravity, plant=plant)
+    k = np.argmin(zeta, axis=-1)[..., None]
+    return (np.take_along_axis(wn, k, -1)[..., 0], np.take_along_axis(zeta, k, -1)[..., 0])
 
 
 def draw_params(params: Params, free: Sequence[str], covariance: ArrayLike, n: int, *,
@@ -140,20 +164,26 @@ def shape_command(shaper: Shaper, command: ArrayLike, *, dt: float,
 class ArmVibration(NamedTuple):
     """Residual arm vibration of a command, shaped and unshaped, on the simulated plant.
 
-    From ``window_start`` [s] on (the command's last change plus the shaper's duration, when
-    both commands have ended):
+    From ``window_start`` [s] on (the command's last change plus the shaper's duration and
+    the plant's input delay, when both commands have ended), in the measured output
+    (``alpha`` by default: the deflection as its gauge reads it):
 
-    - ``*_amplitude`` [rad]: the amplitude of the arm-mode oscillation in α at
-      ``window_start``, 2·|wₖᵀ(x − x*ₖ)·vₖ,α| for the arm's pole pair λₖ (right/left
-      eigenvectors vₖ, wₖ of the linear model, x*ₖ the forced rest of that mode under the held
-      final voltage) applied to the simulated state: the oscillation that is left, without the
-      non-oscillatory decay of the real poles;
-    - ``*_peak`` [rad]: max |α(t) − α(t_end)| over the window, the raw motion;
-    - ``*_rms`` [rad]: the standard deviation of α over the window.
+    - ``shaped_amplitudes`` / ``unshaped_amplitudes`` (K,) [rad]: the amplitude of each
+      oscillatory mode's oscillation in the output at ``window_start``,
+      2·|wₖᵀ(x − x*ₖ)·(c vₖ)| for the pole pair λₖ (right/left eigenvectors vₖ, wₖ of the
+      linear model, c the output's row of C, x*ₖ the forced rest of that mode under the held
+      final voltage) applied to the simulated state: the oscillation that is left, without
+      the non-oscillatory decay of the real poles; the modes are those of
+      :func:`oscillatory_modes`, by rising frequency ``mode_hz`` (K,) [Hz];
+    - ``*_amplitude`` [rad]: their sum over the modes (the one arm mode's amplitude for
+      ``flexjoint``), a bound on the oscillation's envelope;
+    - ``*_peak`` [rad]: max |y(t) − y(t_end)| over the window, the raw motion;
+    - ``*_rms`` [rad]: the standard deviation of the output over the window.
 
     ``shaped``/``unshaped`` are the :class:`~sysid.simulate.Trajectory` records (equal
-    lengths). For a linear plant and impulse times on the sample grid,
-    ``reduction`` = V(ωn, ζ)·e^{ζ ωn tₙ} exactly (V relative to an unshaped command at t = 0).
+    lengths). For a linear plant and impulse times on the sample grid, mode k's
+    ``reductions[k]`` = V(ωₖ, ζₖ)·e^{ζₖ ωₖ tₙ} exactly (V relative to an unshaped command at
+    t = 0).
     """
 
     shaped_amplitude: float
@@ -165,80 +195,101 @@ class ArmVibration(NamedTuple):
     window_start: float
     shaped: Trajectory
     unshaped: Trajectory
+    mode_hz: np.ndarray
+    shaped_amplitudes: np.ndarray
+    unshaped_amplitudes: np.ndarray
 
     @property
     def reduction(self) -> float:
         """shaped_amplitude / unshaped_amplitude (0: no residual vibration left)."""
         return self.shaped_amplitude / self.unshaped_amplitude
 
+    @property
+    def reductions(self) -> np.ndarray:
+        """shaped / unshaped amplitude of each mode (K,)."""
+        return self.shaped_amplitudes / self.unshaped_amplitudes
 
-def _arm_eigen(params: Params):
-    """The arm pole λ (Im > 0), its right eigenvector v (4,) and left row w (4,), and B (4,)."""
-    from ..model import linear_model
 
-    lin = linear_model(params, gravity=True)
+def _oscillatory_eigen(params: Params, plant: Plant):
+    """Every oscillatory pole pair of the plant's linear model, by rising |λ|: the poles λ
+    (K,) (Im > 0), right eigenvectors V (n, K), left rows W (K, n), and B (n,) and C (p, n)."""
+    lin = plant.linear_model(params, gravity=True)
     a = np.asarray(lin.A, dtype=float)
-    if a.shape != (4, 4):
+    if a.shape != (plant.n_states, plant.n_states):
         raise ArgumentError("residual_arm_vibration takes one (unbatched) parameter set",
                             argument="params")
     lam, vecs = np.linalg.eig(a)
-    k, _, zeta = least_damped_pair(lam)
-    k = int(k)
-    if not np.isfinite(zeta):
+    upper = np.flatnonzero(np.isfinite(pair_damping(lam)))
+    if upper.size == 0:
         raise ArgumentError("the linear model has no oscillatory pole pair (overdamped arm)",
                             argument="params")
+    upper = upper[np.argsort(np.abs(lam[upper]), kind="stable")]
     left = np.linalg.inv(vecs)
-    return lam[k], vecs[:, k], left[k], np.asarray(lin.B, dtype=float)[:, 0]
+    return (lam[upper], vecs[:, upper], left[upper], np.asarray(lin.B, dtype=float)[:, 0],
+            np.asarray(lin.C, dtype=float))
 
 
 def residual_arm_vibration(params: Params, shaper: Shaper, command: ArrayLike, *, dt: float,
                            method: str = "zoh", tail: float = 1.0,
                            x0: ArrayLike | None = None,
-                           max_samples: float = MAX_STATE_SAMPLES) -> ArmVibration:
-    """Simulate a voltage ``command`` (N,) [V] shaped and unshaped and measure what α does.
+                           max_samples: float = MAX_STATE_SAMPLES,
+                           plant: str | Plant | None = None,
+                           output: str = "alpha") -> ArmVibration:
+    """Simulate a voltage ``command`` (N,) [V] shaped and unshaped on ``plant`` (default
+    ``flexjoint``) and measure what its ``output`` (the deflection α) does.
 
     The shaped command is :func:`shape_command`; both records are extended by holding their
     last value to the same length: the command's last change, plus the shaper's duration,
-    plus ``tail`` [s]. Both are simulated together with :func:`sysid.simulate` (``method``
-    ``"zoh"``: the linear plant; ``"ode"``: the nonlinear one), and the residual α vibration
-    is measured over the window after the shaped command has ended (see
-    :class:`ArmVibration`). More than ``max_samples`` state samples are refused before
-    anything is simulated (:class:`~sysid.WorkLimitError`, argument ``"tail/dt"``).
+    plus the plant's input delay, plus ``tail`` [s]. Both are simulated together with
+    :func:`sysid.simulate` (``method`` ``"zoh"``: the linear plant; ``"ode"``: the nonlinear
+    one), and the residual vibration of every oscillatory mode is measured over the window
+    after the shaped command has ended (see :class:`ArmVibration`). More than
+    ``max_samples`` state samples are refused before anything is simulated
+    (:class:`~sysid.WorkLimitError`, argument ``"tail/dt"``).
     """
     shaper = _check_shaper(shaper)
+    plant = get_plant(plant)
     u = np.asarray(command, dtype=float)
     if u.ndim != 1 or u.size < 1:
         raise ArgumentError(f"command must have shape (N,), got {u.shape}", argument="command")
     tail = _check_duration(tail, "tail")
     if not (isinstance(dt, int | float | np.floating) and math.isfinite(dt) and dt > 0):
         raise ArgumentError(f"dt must be a positive number of seconds, got {dt!r}", argument="dt")
-    lam, v, w, b = _arm_eigen(params)
+    if output not in plant.output_names:
+        raise ArgumentError(f"output must be one of plant {plant.spec}'s outputs "
+                            f"{plant.output_names}, got {output!r}", argument="output")
+    lam, v, w, b, c = _oscillatory_eigen(params, plant)
+    row = c[plant.output_names.index(output)]
     changes = np.nonzero(np.diff(u) != 0)[0]
     last_change = int(changes[-1]) + 1 if changes.size else 0
     shaper_end = float(np.max(np.asarray(shaper.times, dtype=float)))
-    check_work(2 * 4 * (u.size + (shaper_end + tail) / dt), what=f"two records of the "
-               f"command plus {shaper_end + tail:g} s at dt = {dt:g} s", argument="tail/dt",
-               limit=max_samples)
+    check_work(2 * plant.n_states * (u.size + (shaper_end + tail) / dt), what=f"two records "
+               f"of the command plus {shaper_end + tail:g} s at dt = {dt:g} s",
+               argument="tail/dt", limit=max_samples)
     delay = int(math.ceil(shaper_end / dt - 1e-9))
-    start = last_change + delay + 1
+    start = last_change + delay + int(params.delay) + 1
     total = max(start + int(math.ceil(tail / dt)), u.size + delay)
     total = -(-total // 256) * 256  # a few lengths only, so the simulator compiles rarely
     shaped = np.asarray(shape_command(shaper, u, dt=dt, length=total))
     unshaped = np.concatenate([u, np.full(total - u.size, u[-1])]) if total > u.size else u
     commands = np.stack([shaped, unshaped])
-    traj = simulate(params, commands, dt=dt, x0=x0, method=method)
+    traj = simulate(params, commands, dt=dt, x0=x0, method=method, plant=plant)
     x = np.asarray(traj.x, dtype=float)
-    alpha = x[:, start:, 1]
-    peak = np.max(np.abs(alpha - alpha[:, -1:]), axis=1)
-    rms = alpha.std(axis=1)
-    coordinate = x[:, start] @ w + (w @ b) * commands[:, -1] / lam
-    amplitude = 2 * np.abs(coordinate * v[1])
+    y = np.asarray(traj.output(output), dtype=float)[:, start:]
+    peak = np.max(np.abs(y - y[:, -1:]), axis=1)
+    rms = y.std(axis=1)
+    final = commands[:, -1] + float(params.u0)  # the held voltage at the motor
+    coordinates = x[:, start] @ w.T + (w @ b)[None, :] * final[:, None] / lam[None, :]
+    amplitudes = 2 * np.abs(coordinates * (row @ v)[None, :])  # (2, K)
 
     def one(i):
         return eqx.tree_at(lambda t: (t.u, t.x), traj, (traj.u[i], traj.x[i]))
 
     return ArmVibration(
-        shaped_amplitude=float(amplitude[0]), unshaped_amplitude=float(amplitude[1]),
+        shaped_amplitude=float(np.sum(amplitudes[0])),
+        unshaped_amplitude=float(np.sum(amplitudes[1])),
         shaped_peak=float(peak[0]), unshaped_peak=float(peak[1]), shaped_rms=float(rms[0]),
         unshaped_rms=float(rms[1]), window_start=start * dt, shaped=one(0), unshaped=one(1),
+        mode_hz=np.abs(lam) / (2 * np.pi), shaped_amplitudes=amplitudes[0],
+        unshaped_amplitudes=amplitudes[1],
     )

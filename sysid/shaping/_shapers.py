@@ -452,3 +452,31 @@ def convolve(*shapers: Shaper, tol: float = 1e-9) -> Shaper:
     merged_a = np.bincount(groups, weights=a_np)
     merged_t = np.bincount(groups, weights=t_np) / np.bincount(groups)
     return Shaper(merged_a, merged_t, name=name)
+
+
+_PER_MODE = {"zv": zv, "zvd": zvd, "zvdd": zvdd, "ei": ei, "ei2": ei2, "umzv": umzv}
+"""The single-mode constructors :func:`multimode` convolves, by kind."""
+
+
+def multimode(wn: ArrayLike, zeta: ArrayLike = 0.0, *, kind: str = "zvd",
+              vtol: float = DEFAULT_VTOL) -> Shaper:
+    """The multi-mode shaper of the modes (``wn`` (K,) [rad/s], ``zeta`` (K,) or scalar):
+    one single-mode shaper of ``kind`` per mode, convolved (:func:`convolve`).
+
+    ``kind`` is ``"zv"``, ``"zvd"``, ``"zvdd"``, ``"ei"``, ``"ei2"`` (with ``vtol``) or
+    ``"umzv"``. V vanishes (ZV family, UM-ZV) or stays within ``vtol`` (EI family) at every
+    mode, since the residual vibration of a convolution is the product of its factors' (each
+    ≤ 1 for a positive shaper); the duration is the sum of the per-mode durations. For the
+    shortest train with a worst case over all modes' bands, use :func:`design` with the same
+    ``wn`` and ``zeta`` (for example started from this shaper, ``initial=``).
+    """
+    if kind not in _PER_MODE:
+        raise ArgumentError(f"kind must be one of {', '.join(_PER_MODE)}, got {kind!r}",
+                            argument="kind")
+    wn_a, zeta_a = _check_mode(wn, zeta)
+    wn_a, zeta_a = np.broadcast_arrays(wn_a, zeta_a)
+    if wn_a.size == 0:
+        raise ArgumentError("multimode needs at least one mode", argument="wn")
+    options = {"vtol": vtol} if kind in ("ei", "ei2") else {}
+    return convolve(*(_PER_MODE[kind](float(w), float(z), **options)
+                      for w, z in zip(wn_a.ravel(), zeta_a.ravel(), strict=True)))

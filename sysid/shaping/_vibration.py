@@ -167,13 +167,12 @@ def excitation(shaper: Shaper, wn: float, zeta: float = 0.0) -> Excitation:
 def worst_vibration(shaper: Shaper, wn: ArrayLike, zeta: ArrayLike = 0.0, *,
                     band: float = 0.2) -> tuple[float, float]:
     """The true worst case of V over ω ∈ [1 − band, 1 + band]·ωn of each mode (``wn``,
-    ``zeta`` broadcast; ``band`` 0 for the modes themselves): ``(V, ω where it occurs)``, from
-    the designers' fine grid refined by a parabola at each local maximum."""
+    ``zeta`` and ``band`` broadcast, so one band per mode is allowed; ``band`` 0 for the
+    modes themselves): ``(V, ω [rad/s] where it occurs)``, from the designers' fine grid
+    refined by a parabola at each local maximum."""
     shaper = _check_shaper(shaper)
-    wn_a, zeta_a = _modes_from(wn, zeta)
-    b = _check_band(band, allow_zero=True)
-    om, _, v2 = _worst(np.asarray(shaper.amplitudes), np.asarray(shaper.times),
-                       _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a))
+    bands, _, _, _ = _mode_bands(wn, zeta, band, allow_zero=True)
+    om, _, v2 = _worst(np.asarray(shaper.amplitudes), np.asarray(shaper.times), bands)
     i = int(np.argmax(v2))
     return math.sqrt(max(float(v2[i]), 0.0) / _PCT2), float(om[i])
 
@@ -274,14 +273,40 @@ def _worst(a, t, bands: _Bands):
     return cand_om, cand_ze, v2c
 
 
-def _check_band(band, *, allow_zero: bool = False) -> float:
-    b = float(band)
-    ok = (0 <= b < 1) if allow_zero else (0 < b < 1)
-    if not (math.isfinite(b) and ok):
+def _check_band(band, *, allow_zero: bool = False) -> float | np.ndarray:
+    """A half-width fraction in (0, 1) ([0, 1) with ``allow_zero``): a float, or an array
+    (one per mode) when ``band`` is one."""
+    try:
+        b = np.asarray(band, dtype=float)
+    except (TypeError, ValueError):
+        b = np.full(1, np.nan)
+    ok = (0 <= b) & (b < 1) if allow_zero else (0 < b) & (b < 1)
+    if b.size == 0 or not (np.all(np.isfinite(b)) and np.all(ok)):
         expected = "[0, 1)" if allow_zero else "(0, 1)"
         raise ArgumentError(f"band must be a half-width fraction of ωn in {expected} "
-                            f"(0.2 is ±20 %), got {band!r}", argument="band")
-    return b
+                            f"(0.2 is ±20 %), or one per mode, got {band!r}", argument="band")
+    return float(b) if b.ndim == 0 else b
+
+
+def _mode_bands(wn, zeta, band, *, allow_zero: bool = False
+                ) -> tuple[_Bands, np.ndarray, np.ndarray, str]:
+    """The design bands [1 − band, 1 + band]·ωn at ζ of the modes (``wn``, ``zeta`` and
+    ``band`` broadcast together, then flattened): the bands, ωn (M,), ζ (M,) and a label of
+    the band (``0.2``, or ``0.1/0.2`` per mode)."""
+    wn_a, zeta_a = _modes_from(wn, zeta)
+    b = _check_band(band, allow_zero=allow_zero)
+    if isinstance(b, float):
+        label = f"{b:g}"
+    else:
+        try:
+            wn_b, zeta_b, b = np.broadcast_arrays(np.asarray(wn, float), np.asarray(zeta, float),
+                                                  b)
+        except ValueError:
+            raise ArgumentError(f"band {b.tolist()} does not match the modes (wn of shape "
+                                f"{np.shape(wn)})", argument="band") from None
+        wn_a, zeta_a, b = wn_b.ravel(), zeta_b.ravel(), b.ravel()
+        label = "/".join(f"{x:g}" for x in b)
+    return _Bands(wn_a * (1 - b), wn_a * (1 + b), zeta_a), wn_a, zeta_a, label
 
 
 def _check_duration(value, name: str = "max_duration") -> float:

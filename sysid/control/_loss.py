@@ -1,0 +1,95 @@
+"""The differentiable objective of :func:`~sysid.control.tune`: the constraint limits, the
+optimisation vector's unpacking into gains and shaper, the sampled closed loop's state
+matrix (with its delay line) and the jitted loss with its gradient."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..model import COULOMB_SMOOTHING
+from ..shaping import Shaper
+from ..tolerances import LOOP_TOLERANCES
+from ._loop import _loop, _step_reference, _tip_and_deflection_rows
+
+
+class _Limits(NamedTuple):
+    band: float  # rad, the tip band the search enforces after the target time
+    overshoot: float  # rad
+    alpha: float  # rad
+    rho: float  # largest allowed |z| of the sampled closed loop
+
+
+def _unpack(z, scale, base_shaper, co_design: bool, n_impulses: int):
+    """Gains (n,) and shaper (amplitudes, times) from the optimisation vector z: the first
+    n = ``scale.size`` entries are the gains over ``scale``, then (with ``co_design``) the
+    impulse logits and the softplus-preimages of the gaps between impulse times."""
+    size = scale.shape[-1]
+    gains = z[:size] * scale
+    if base_shaper is None:
+        return gains, None
+    if not co_design:
+        return gains, base_shaper
+    amplitudes = jax.nn.softmax(z[size:size + n_impulses])  # non-negative, summing to 1
+    gaps = jax.nn.softplus(z[size + n_impulses:])  # increasing times from 0
+    return gains, (amplitudes, jnp.concatenate([jnp.zeros(1, gaps.dtype), jnp.cumsum(gaps)]))
+
+
+def _sampled_loop_matrix(ad: Array, bd: Array, gains: Array, delay: int) -> Array:
+    """The sampled closed loop's state matrix (B, n + d, n + d) under u = −K x with the
+    command ``delay`` d samples late: the state [x, b₀ … b_{d−1}] of the plant and the delay
+    line, x⁺ = Ad x + Bd b₀, b_i⁺ = b_{i+1}, b_{d−1}⁺ = −K x (Ad x − Bd K x when d = 0)."""
+    if not delay:
+        return ad - bd[:, :, None] * gains[None, None, :]
+    batch, size = bd.shape
+    dtype = ad.dtype
+    plant_rows = jnp.concatenate([ad, bd[:, :, None],
+                                  jnp.zeros((batch, size, delay - 1), dtype)], -1)
+    shift_rows = jnp.concatenate([jnp.zeros((delay - 1, size + 1), dtype),
+                                  jnp.eye(delay - 1, dtype=dtype)], -1)
+    command_row = jnp.concatenate([-gains.astype(dtype), jnp.zeros(delay, dtype)])[None]
+    lower = jnp.broadcast_to(jnp.concatenate([shift_rows, command_row]),
+                             (batch, delay, size + delay))
+    return jnp.concatenate([plant_rows, lower], -2)
+
+
+@functools.partial(jax.jit, static_argnames=("plant", "n", "dt", "vmax", "velocity",
+                                             "co_design", "n_impulses", "method", "substeps"))
+def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
+                 plant, n, dt, vmax, velocity, co_design, n_impulses, method, substeps):
+    """Squared constraint violations (and a small tracking term) of a design, and its
+    gradient; jitted once per static layout so that repeated designs do not recompile."""
+
+    def loss(z):
+        gains, sh = _unpack(z, scale, base_shaper, co_design, n_impulses)
+        t = jnp.arange(n) * dt
+        reference = _step_reference(step, n, dt, None if sh is None else Shaper(*sh))
+        x, u, _, _ = _loop(design_set, gains, reference,
+                           jnp.zeros(plant.n_states, reference.dtype), plant=plant, dt=dt,
+                           vmax=vmax, method=method, velocity=velocity, filter_hz=50.0,
+                           filter_zeta=0.9, substeps=substeps, rtol=LOOP_TOLERANCES.rtol,
+                           atol=LOOP_TOLERANCES.atol, max_steps=LOOP_TOLERANCES.max_steps,
+                           coulomb_smoothing=COULOMB_SMOOTHING)
+        tip_row, deflection_row = _tip_and_deflection_rows(
+            plant.output_names, plant.hub_position,
+            jnp.asarray(plant.output_matrix(design_set), x.dtype))
+        tip = jnp.einsum("...n,...kn->...k", tip_row, x)
+        deflection = jnp.einsum("...n,...kn->...k", deflection_row, x)
+        sign = jnp.sign(step)
+        error = (tip - step) * sign
+        band_term = jnp.sum(jnp.where(t >= target,
+                                      jax.nn.relu(jnp.abs(error) - limits.band) ** 2, 0.0))
+        over_term = jnp.sum(jax.nn.relu(error - limits.overshoot) ** 2)
+        alpha_term = jnp.sum(jax.nn.relu(jnp.abs(deflection) - limits.alpha) ** 2)
+        closed = _sampled_loop_matrix(ad, bd, gains, design_set.delay)
+        rho = jnp.max(jnp.abs(jnp.linalg.eigvals(closed)))
+        stab_term = jax.nn.relu(rho - limits.rho) ** 2 / dt**2
+        tracking = jnp.mean(t * jnp.abs(error)) / (jnp.abs(step) * n * dt)
+        return (band_term / limits.band**2 + over_term / limits.overshoot**2
+                + alpha_term / limits.alpha**2 + 1e4 * stab_term + 1e-3 * tracking)
+
+    return jax.value_and_grad(loss)(z)

@@ -1,0 +1,437 @@
+"""Gradient tuning of the gains (and optionally a co-designed shaper): :func:`tune`, its
+:class:`TuneResult`, and the named steps it runs — build the problem, lower the settling
+target, co-design, summarise."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+from jax import Array
+from jax.typing import ArrayLike
+
+from ..errors import ArgumentError
+from ..limits import MAX_STATE_SAMPLES
+from ..params import Params
+from ..plants import FLEXJOINT, Plant, get_plant
+from ..progress import Progress, ProgressCallback
+from ..shaping import Shaper
+from ._design import _gain_vector, lqr
+from ._loop import (
+    LoopMetrics,
+    _discretize_flat,
+    _flatten_params,
+    _is_real,
+    _samples,
+    _step_reference,
+    check_choices,
+    closed_loop,
+    loop_metrics,
+)
+from ._loss import _Limits, _tuning_loss, _unpack
+
+
+class TuneResult(NamedTuple):
+    """The outcome of :func:`tune`.
+
+    - ``gains`` (n,): K of u = K (x_ref − x̂) for the states ``state_names`` of ``plant``
+      (its spec); ``shaper``: the co-designed or given shaper (None without one);
+    - ``metrics``: :class:`LoopMetrics` of the nominal parameters on the sampled, saturated
+      loop; ``worst_case``: the worst of each over ``samples`` (None without samples), and
+      ``sample_metrics`` per sample;
+    - ``baseline_gains``, ``baseline_metrics``, ``baseline_worst_case``: the same for the
+      starting gains (continuous LQR with :func:`lqr_weights` unless ``init`` was given)
+      with the starting shaper ``baseline_shaper``;
+    - ``feasible``: every constraint met (on every sample); ``history``: the (settling target
+      [s], met) pairs the search tried; ``evaluations``: loss-and-gradient evaluations;
+      ``seconds``: wall time;
+    - the design's settings: ``step`` [rad], ``dt`` [s], ``vmax`` [V], ``velocity``,
+      ``method``, ``max_alpha_deg`` [deg], ``max_overshoot_pct`` [%].
+    """
+
+    gains: np.ndarray
+    shaper: object | None
+    metrics: LoopMetrics
+    worst_case: LoopMetrics | None
+    sample_metrics: LoopMetrics | None
+    baseline_gains: np.ndarray
+    baseline_metrics: LoopMetrics
+    baseline_worst_case: LoopMetrics | None
+    feasible: bool
+    history: list
+    evaluations: int
+    seconds: float
+    baseline_shaper: object | None = None
+    plant: str = "flexjoint"
+    state_names: tuple[str, ...] = FLEXJOINT.state_names
+    step: float = math.nan
+    dt: float = math.nan
+    vmax: float = math.nan
+    velocity: str = "exact"
+    method: str = "zoh"
+    max_alpha_deg: float = math.nan
+    max_overshoot_pct: float = math.nan
+
+    def to_dict(self, *, params: str | None = None, robust: dict | None = None) -> dict:
+        """The design as JSON-ready data (what ``sysid tune --json`` writes): the gains and
+        the law, the settings, the shaper, the metrics (nominal and worst case) of the
+        design and of the LQR baseline, feasibility and the limits. ``params`` labels the
+        parameter set and ``robust`` records the grid spreads the samples came from (the
+        result knows neither). A plant other than ``flexjoint`` adds ``plant`` (its spec)
+        and ``states`` (the order of K)."""
+        from .. import __version__
+
+        def metrics(m):
+            return None if m is None else m.to_dict()
+
+        def shaper(s):
+            return None if s is None else s.to_dict()
+
+        document = {"K": [float(v) for v in self.gains], "law": "u = K (x_ref - x)"}
+        if self.plant != FLEXJOINT.spec:
+            document.update(plant=self.plant, states=list(self.state_names))
+        document.update({
+            "dt": self.dt, "vmax": self.vmax,
+            "shaper": shaper(self.shaper),
+            "metrics": metrics(self.metrics),
+            "worst_case": metrics(self.worst_case),
+            "baseline_lqr": {"K": [float(v) for v in self.baseline_gains],
+                             "shaper": shaper(self.baseline_shaper),
+                             "metrics": metrics(self.baseline_metrics),
+                             "worst_case": metrics(self.baseline_worst_case)},
+            "feasible": bool(self.feasible),
+            "step_deg": round(math.degrees(self.step), 12), "velocity": self.velocity,
+            "method": self.method,
+            "robust": None if robust is None else dict(robust),
+            "limits": {"max_alpha_deg": self.max_alpha_deg,
+                       "max_overshoot_pct": self.max_overshoot_pct},
+            "params": params, "seconds": self.seconds, "sysid_version": __version__,
+        })
+        return document
+
+
+def _meets(m: LoopMetrics, *, max_alpha_deg, max_overshoot_pct) -> bool:
+    return (math.isfinite(float(m.tip_settling_s))
+            and float(m.tip_overshoot_pct) <= max_overshoot_pct
+            and float(m.max_alpha_deg) <= max_alpha_deg)
+
+
+class _Problem(NamedTuple):
+    """One tuning problem, built once by :func:`_tuning_problem`."""
+
+    plant: Plant
+    params: Params  # the nominal set
+    samples: Params | None  # the robust set, or None
+    design_set: Params  # the set designed on, every field flattened to (B,) floats
+    n: int  # time samples of the horizon
+    k0: np.ndarray  # the starting gains (n_states,)
+    scale: Array  # (n_states,): K = z[:n_states] · scale
+    ad: Array  # (B, n_states, n_states) ZOH matrices of the design set
+    bd: Array  # (B, n_states)
+    limits: _Limits
+    constraints: dict  # max_alpha_deg, max_overshoot_pct: what a measured design must meet
+    step: float  # rad
+    dt: float  # s
+    vmax: float  # V
+    horizon: float  # s
+    settle_band: float  # fraction of the step
+    velocity: str
+    method: str
+    substeps: int  # fixed Tsit5 steps per sample in the gradient (1 for zoh)
+
+
+class _Tally:
+    """What a tune counts as it goes: loss-and-gradient ``evaluations`` and the
+    (target, met) ``history`` of its solves."""
+
+    def __init__(self) -> None:
+        self.evaluations = 0
+        self.history: list[tuple[float, bool]] = []
+
+
+def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, tolerance, dt,
+                          vmax, settle_band, stability_margin, velocity, method,
+                          design_substeps, co_design, shaper) -> None:
+    """Raise :class:`~sysid.ArgumentError` naming the first bad argument of :func:`tune`."""
+    if not (_is_real(step) and math.isfinite(step) and step != 0):
+        raise ArgumentError(f"step must be a non-zero number of rad, got {step}",
+                            argument="step")
+    for name, value in (("horizon", horizon), ("max_alpha_deg", max_alpha_deg),
+                        ("max_overshoot_pct", max_overshoot_pct), ("tolerance", tolerance),
+                        ("dt", dt), ("vmax", vmax)):
+        if not (_is_real(value) and math.isfinite(value) and value > 0):
+            raise ArgumentError(f"{name} must be positive, got {value}", argument=name)
+    if not 0 < settle_band < 1:
+        raise ArgumentError(f"settle_band must be a fraction in (0, 1), got {settle_band}",
+                            argument="settle_band")
+    if not stability_margin >= 0:
+        raise ArgumentError(f"stability_margin must be >= 0, got {stability_margin}",
+                            argument="stability_margin")
+    check_choices(method=method, velocity=velocity)
+    if not (isinstance(design_substeps, int) and design_substeps >= 1):
+        raise ArgumentError(f"design_substeps must be an integer >= 1, got {design_substeps!r}",
+                            argument="design_substeps")
+    if co_design and shaper is None:
+        raise ArgumentError("co_design needs a starting shaper", argument="shaper")
+
+
+def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
+                    init: ArrayLike | None, *, step, dt, vmax, horizon, settle_band,
+                    max_alpha_deg, max_overshoot_pct, stability_margin, velocity, method,
+                    design_substeps, max_samples) -> _Problem:
+    """Build the problem: the design set flattened, the horizon's sample count (refused past
+    ``max_samples`` state samples), the starting gains and their scale, the design set's
+    ZOH matrices and the constraint limits (with their 5 % margin)."""
+    plant.check_params(params)
+    if samples is not None:
+        plant.check_params(samples, source="samples")
+    design_set, _ = _flatten_params(params if samples is None else samples,
+                                    jnp.result_type(float))
+    plants = int(jax.tree.leaves(design_set)[0].shape[0]) if jax.tree.leaves(design_set) else 1
+    n = _samples(horizon, dt, name="horizon", per_sample=plant.n_states * plants,
+                 max_samples=max_samples, what=f"a tuning loop over {plants} plant(s)")
+    k0 = lqr(params, plant=plant) if init is None else _gain_vector(init, plant, "init")
+    ad, bd = _discretize_flat(design_set, dt, plant)
+    return _Problem(
+        plant=plant, params=params, samples=samples, design_set=design_set, n=n, k0=k0,
+        scale=jnp.asarray(np.where(np.abs(k0) > 1e-6, k0, 1.0)), ad=ad, bd=bd,
+        limits=_Limits(band=0.95 * settle_band * abs(step),
+                       overshoot=0.95 * max_overshoot_pct / 100 * abs(step),
+                       alpha=math.radians(0.99 * max_alpha_deg),
+                       rho=math.exp(-stability_margin * dt)),
+        constraints=dict(max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct),
+        step=float(step), dt=float(dt), vmax=float(vmax), horizon=float(horizon),
+        settle_band=float(settle_band), velocity=velocity, method=method,
+        substeps=1 if method == "zoh" else design_substeps)
+
+
+def _measure(problem: _Problem, gains, shaper, where: Params) -> LoopMetrics:
+    """Metrics of a design on the parameters ``where``, by :func:`closed_loop`'s checked
+    solver (not the fixed steps the gradient goes through)."""
+    reference = _step_reference(problem.step, problem.n, problem.dt, shaper)
+    loop = closed_loop(where, gains, reference, plant=problem.plant, dt=problem.dt,
+                       vmax=problem.vmax, method=problem.method, velocity=problem.velocity)
+    return loop_metrics(loop, settle_band=problem.settle_band)
+
+
+def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int,
+                      tally: _Tally):
+    """The L-BFGS objective ``f(z, target) -> (loss, gradient)`` in numpy, counting
+    evaluations in ``tally``."""
+    def objective(z, target):
+        tally.evaluations += 1
+        value, gradient = _tuning_loss(
+            jnp.asarray(z), target, problem.design_set, problem.scale, fixed, problem.step,
+            problem.limits, problem.ad, problem.bd, plant=problem.plant, n=problem.n,
+            dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, co_design=co_design,
+            n_impulses=n_impulses, method=problem.method, substeps=problem.substeps)
+        return float(value), np.asarray(gradient, float)
+
+    return objective
+
+
+def _report(progress: ProgressCallback | None, tally: _Tally, target: float, met: bool,
+            settling: float, loss: float) -> None:
+    """Send one :class:`~sysid.progress.Progress` of stage ``"target"`` (after a solve)."""
+    if progress is None:
+        return
+    state = "met" if met else "missed"
+    progress(Progress(
+        task="tune", stage="target", iteration=len(tally.history), loss=float(loss),
+        detail={"target": float(target), "met": bool(met), "settling": float(settling),
+                "evaluations": tally.evaluations},
+        message=f"settling target {target:.4f} s {state} (measured {settling:.4f} s, "
+                f"{tally.evaluations} evaluations)"))
+
+
+def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally: _Tally, *,
+                      max_rounds: int, tolerance: float, progress: ProgressCallback | None):
+    """The settling-target search from the optimisation vector ``z``: for each target T an
+    L-BFGS solve of the violations; a solve that meets the constraints is kept when it
+    settles faster than the best so far; T is lowered by 10 % after a success and bisected
+    after a failure (relaxed by 30 % while nothing is feasible). Returns ((gains (n,),
+    shaper or None), the best measured worst-case metrics or None)."""
+    n_imp = 0 if base_shaper is None else int(np.asarray(base_shaper.amplitudes).size)
+    fixed = None if base_shaper is None else (jnp.asarray(base_shaper.amplitudes),
+                                              jnp.asarray(base_shaper.times))
+    objective = _design_objective(problem, fixed, co_design, n_imp, tally)
+
+    def decode(zz):
+        gains, sh = _unpack(jnp.asarray(zz), problem.scale, fixed, co_design, n_imp)
+        return np.asarray(gains), None if sh is None else Shaper(*map(np.asarray, sh))
+
+    def measure(zz):
+        return _measure(problem, *decode(zz), problem.design_set).worst()
+
+    horizon = problem.horizon
+    m = measure(z)
+    best_z, best = (z, m) if _meets(m, **problem.constraints) else (None, None)
+    upper = float(m.tip_settling_s) if best is not None else None
+    lower = 0.0
+    target = 0.9 * upper if upper is not None else 0.5 * horizon
+    candidate = z
+    for _ in range(max_rounds):
+        res = scipy.optimize.minimize(objective, z if best_z is None else best_z,
+                                      args=(target,), jac=True, method="L-BFGS-B",
+                                      options={"maxiter": 300})
+        candidate = res.x
+        m = measure(candidate)
+        usable = _meets(m, **problem.constraints)
+        ok = usable and float(m.tip_settling_s) <= target + 1e-12
+        tally.history.append((float(target), ok))
+        _report(progress, tally, target, ok, float(m.tip_settling_s), res.fun)
+        if usable and (best is None or m.tip_settling_s < best.tip_settling_s):
+            best_z, best = candidate, m  # an improvement even when it missed the target
+            upper = float(m.tip_settling_s)
+        if not ok:
+            lower = max(lower, float(target))
+            if upper is None:  # nothing feasible yet: relax the target
+                target = min(0.8 * horizon, 1.3 * target)
+                lower = 0.0
+                continue
+        if upper - lower < tolerance:
+            break
+        target = max(0.9 * upper, 0.5 * (lower + upper)) if ok else 0.5 * (lower + upper)
+    chosen = candidate if best_z is None else best_z
+    return decode(chosen), best
+
+
+def _shaper_start(gains_z, shaper, transparent: bool = False) -> np.ndarray:
+    """The optimisation vector of gains ``gains_z`` (n,) and ``shaper`` (or, ``transparent``,
+    a copy whose first impulse carries nearly all the weight)."""
+    a = np.clip(np.asarray(shaper.amplitudes, float), 1e-3, None)
+    if transparent:
+        a = np.r_[1.0, np.full(a.size - 1, 0.02)]
+    gaps = np.maximum(np.diff(np.asarray(shaper.times, float)), 1e-3)
+    return np.concatenate([gains_z, np.log(a / a.sum()), gaps + np.log(-np.expm1(-gaps))])
+
+
+def _co_design(problem: _Problem, shaper, tally: _Tally, **search):
+    """Gains and shaper optimised together from two starts — the given shaper with the
+    starting gains, and a nearly transparent copy with the gains tuned alone — the faster
+    feasible one kept (so the co-design is never worse than tuning K alone)."""
+    ones = np.ones(problem.plant.n_states)
+    (k_alone, _), _ = _lower_the_target(problem, ones, None, False, tally, **search)
+    runs = [_lower_the_target(problem, _shaper_start(ones, shaper), shaper, True, tally,
+                              **search),
+            _lower_the_target(problem, _shaper_start(k_alone / np.asarray(problem.scale),
+                                                     shaper, transparent=True),
+                              shaper, True, tally, **search)]
+    feasible_runs = [r for r in runs if r[1] is not None]
+    return min(feasible_runs or runs, key=lambda r: float(
+        r[1].tip_settling_s) if r[1] is not None else math.inf)
+
+
+def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best, tally: _Tally,
+               seconds: float) -> TuneResult:
+    """Measure the design and the baseline, nominal and over the samples, as a
+    :class:`TuneResult`."""
+    gains = np.asarray(gains, float)
+    result_shaper = shaper
+    if impulses is not None and co_design:
+        result_shaper = Shaper(np.asarray(impulses.amplitudes, float),
+                               np.asarray(impulses.times, float), name="co-designed")
+    nominal = _measure(problem, gains, result_shaper, problem.params)
+    base_nominal = _measure(problem, problem.k0, shaper, problem.params)
+    worst = per = base_worst = None
+    if problem.samples is not None:
+        per = _measure(problem, gains, result_shaper, problem.samples)
+        worst = per.worst()
+        base_worst = _measure(problem, problem.k0, shaper, problem.samples).worst()
+    return TuneResult(
+        gains, result_shaper, nominal, worst, per, problem.k0, base_nominal, base_worst,
+        best is not None, tally.history, tally.evaluations, seconds, baseline_shaper=shaper,
+        plant=problem.plant.spec, state_names=problem.plant.state_names, step=problem.step,
+        dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, method=problem.method,
+        max_alpha_deg=problem.constraints["max_alpha_deg"],
+        max_overshoot_pct=problem.constraints["max_overshoot_pct"])
+
+
+def tune(
+    params: Params,
+    *,
+    plant: str | Plant | None = None,
+    samples: Params | None = None,
+    step: float = math.radians(20.0),
+    dt: float = 0.002,
+    vmax: float = 10.0,
+    horizon: float = 1.5,
+    settle_band: float = 0.02,
+    max_alpha_deg: float = 3.0,
+    max_overshoot_pct: float = 2.0,
+    stability_margin: float = 3.0,
+    velocity: str = "exact",
+    method: str = "zoh",
+    design_substeps: int = 4,
+    init: ArrayLike | None = None,
+    shaper=None,
+    co_design: bool = False,
+    max_rounds: int = 24,
+    tolerance: float = 0.002,
+    progress: ProgressCallback | None = None,
+    max_samples: float = MAX_STATE_SAMPLES,
+) -> TuneResult:
+    """Tune K (n,) by gradient descent for the fastest tip settling under the constraints.
+
+    ``plant`` is the model structure (default ``"flexjoint"``); the tip and the deflection
+    are its ``"tip"`` and ``"alpha"`` outputs (:class:`ClosedLoop`). The loop is simulated
+    as the rig runs it (sampled at ``dt`` [s], ZOH, clipped to ±``vmax`` [V], the input
+    delay and bias of the parameters, ``velocity`` exact or filtered), for a hub step of
+    ``step`` rad over ``horizon`` s, on the linear plant (``method="zoh"``) or with
+    ``method="ode"`` on the nonlinear one (gravity, hub Coulomb friction; the gradients then
+    go through ``design_substeps`` fixed Tsit5 steps per sample, and every measured metric
+    through :func:`closed_loop`'s checked solver). Constraints: max |α| ≤
+    ``max_alpha_deg``, tip overshoot ≤ ``max_overshoot_pct``, every pole of the sampled
+    linear loop (with its delay line) inside |z| ≤ e^{−σ dt} (σ = ``stability_margin``
+    1/s). With ``samples`` (a batched :class:`~sysid.params.Params`, e.g.
+    :func:`grid_samples` or draws from a fit's covariance) they must hold on every sample
+    and the settling time minimised is the worst one: the minimax, in epigraph form.
+
+    The steps: build the problem (:func:`_tuning_problem`: design set, starting gains —
+    ``init`` or :func:`lqr` with :func:`lqr_weights` — limits), lower the settling target
+    (:func:`_lower_the_target`), optionally co-design the shaper (:func:`_co_design`), and
+    summarise (:func:`_summarise`). For each target T, L-BFGS (jax gradients through the
+    loop) minimises the squared violations of the tip band ±``settle_band`` after T and of
+    the constraints (with a 5 % margin). A solve whose measured metrics meet the
+    constraints on every sample is kept when it settles faster than the best so far; T is
+    lowered by 10 % after a success and bisected after a failure, until the bracket is
+    below ``tolerance`` s or after ``max_rounds`` solves. A ``shaper`` (a
+    :class:`~sysid.shaping.Shaper`) shapes the reference; with ``co_design`` its amplitudes
+    and times are optimised with K (non-negative, summing to 1), from two starts: the given
+    shaper with the initial gains, and a nearly transparent copy of it with the gains tuned
+    without a shaper — so the co-design is never worse than tuning K alone.
+
+    ``progress`` receives a :class:`~sysid.progress.Progress` after each solve (task
+    ``"tune"``, stage ``"target"``, ``iteration`` the solve's number, ``loss`` the solve's
+    final objective, ``detail`` {target [s], met, settling [s] (measured, NaN if it does
+    not settle), evaluations (so far)}). A horizon whose loop over the design set would
+    need more than ``max_samples`` state samples (time samples × plants × n) is refused
+    before any work (:class:`~sysid.WorkLimitError`, argument ``"horizon/dt"``).
+    """
+    start_time = time.perf_counter()
+    plant = get_plant(plant)
+    _check_tune_arguments(step=step, horizon=horizon, max_alpha_deg=max_alpha_deg,
+                          max_overshoot_pct=max_overshoot_pct, tolerance=tolerance, dt=dt,
+                          vmax=vmax, settle_band=settle_band, stability_margin=stability_margin,
+                          velocity=velocity, method=method, design_substeps=design_substeps,
+                          co_design=co_design, shaper=shaper)
+    problem = _tuning_problem(params, samples, plant, init, step=step, dt=dt, vmax=vmax,
+                              horizon=horizon, settle_band=settle_band,
+                              max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct,
+                              stability_margin=stability_margin, velocity=velocity,
+                              method=method, design_substeps=design_substeps,
+                              max_samples=max_samples)
+    tally = _Tally()
+    search = dict(max_rounds=max_rounds, tolerance=tolerance, progress=progress)
+    if shaper is None or not co_design:
+        (gains, impulses), best = _lower_the_target(problem, np.ones(plant.n_states), shaper,
+                                                    False, tally, **search)
+    else:
+        (gains, impulses), best = _co_design(problem, shaper, tally, **search)
+    return _summarise(problem, gains, impulses, shaper, co_design, best, tally,
+                      time.perf_counter() - start_time)
