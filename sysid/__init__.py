@@ -9,6 +9,8 @@ from . import analysis as analysis
 from . import control as control
 from . import data as data
 from . import fit_checks as fit_checks
+from . import fit_problem as fit_problem
+from . import fit_result as fit_result
 from . import limits as limits
 from . import outputs as outputs
 from . import plants as plants

@@ -1,0 +1,224 @@
+"""What a fit found: :class:`FitResult`, its covariance and intervals, and what the data
+cannot identify.
+
+The covariance is the Gauss–Newton inverse Hessian with each record's and channel's own
+residual variance (a sandwich, since the channels are normalised by their spread, not their
+noise), and the singular values of the scaled Jacobian tell which parameter combinations the
+data cannot separate (MODEL.md §7).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from .metrics import WhitenessTest, fit_percent, whiteness
+from .params import PARAM_NAMES, Params
+from .simulate import simulate
+
+Z95 = 1.959963984540054
+"""The two-sided 95 % quantile of the standard normal."""
+
+
+class Identifiability(NamedTuple):
+    """Singular values of the log-scaled Jacobian, and the combinations the data cannot tell.
+
+    ``unidentifiable`` lists, for each singular value below ``tolerance``·max, the direction
+    in log-parameter space as ``{name: exponent}`` (largest exponent 1): the data do not
+    determine the product Π name^exponent.
+    """
+
+    singular_values: np.ndarray
+    condition_number: float
+    tolerance: float
+    unidentifiable: list[dict[str, float]]
+
+    @property
+    def ok(self) -> bool:
+        return not self.unidentifiable
+
+
+class FitResult(NamedTuple):
+    """What :func:`fit` found.
+
+    ``std`` and ``ci95`` (the log-normal 95 % interval) are None for fixed parameters, for
+    free ones the data cannot identify and for those that ended at a bound (``at_bound``).
+    ``x0`` (n,) and ``states`` (N, n) are each record's estimated initial state and the
+    fitted model simulated freely from it over the whole record (n states of ``plant``, the
+    spec of the structure fitted), which is also what ``fit_percent`` and ``whiteness`` (per
+    measured channel, of the free-run residual) score, even when the fit used segments.
+    ``covariance`` and ``correlation`` cover the free parameters
+    in log, then the estimated states.
+
+    ``verdict`` is ``"ok"`` or ``"suspect"``; ``suspect_reasons`` says why: a channel's FIT
+    below ``min_fit_percent`` on some record, a free parameter outside its documented
+    physical range (:data:`~sysid.params.PARAM_RANGES`), one that moved more than
+    :data:`~sysid.fit_checks.SUSPECT_FACTOR` times from its start, or a record spanning
+    fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of the fitted arm mode. A
+    suspect fit "converged" to something the data do not support; do not use its parameters
+    without looking.
+    """
+
+    params: Params
+    free: tuple[str, ...]
+    std: dict[str, float | None]
+    ci95: dict[str, tuple[float, float] | None]
+    at_bound: tuple[str, ...]
+    covariance: np.ndarray
+    correlation: np.ndarray
+    x0: list[np.ndarray]
+    states: list[np.ndarray]
+    fit_percent: list[dict[str, float]]
+    whiteness: list[dict[str, WhitenessTest]]
+    loss: float
+    iterations: int
+    converged: bool
+    segments: list[int]
+    identifiability: Identifiability
+    verdict: str = "ok"
+    suspect_reasons: tuple[str, ...] = ()
+    plant: str = "flexjoint"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
+        parameter's value, whether free, std and 95 % interval; the FIT % (mean over records
+        and per record), the initial states, the diagnostics, the correlation of the free
+        parameters and the verdict. The states and the covariance are left out."""
+        ident = self.identifiability
+        n_free = len(self.free)
+        return {
+            "plant": self.plant,
+            "params": {name: {"value": (int if name == "delay" else float)(
+                                  getattr(self.params, name)),
+                              "free": name in self.free, "std": self.std.get(name),
+                              "ci95": list(self.ci95[name]) if self.ci95.get(name) else None}
+                       for name in PARAM_NAMES if getattr(self.params, name) is not None},
+            "fit_percent": {c: float(np.mean([f[c] for f in self.fit_percent]))
+                            for c in self.fit_percent[0]},
+            "fit_percent_per_record": self.fit_percent,
+            "x0": [[float(v) for v in x0] for x0 in self.x0],
+            "at_bound": list(self.at_bound), "segments": self.segments,
+            "whiteness": [{c: {"p_value": test.p_value, "white": test.white,
+                               "fraction_outside": test.fraction_outside}
+                           for c, test in record.items()} for record in self.whiteness],
+            "converged": self.converged, "iterations": self.iterations, "loss": self.loss,
+            "identifiability": {"ok": ident.ok, "condition_number": ident.condition_number,
+                                "singular_values": [float(v) for v in ident.singular_values],
+                                "unidentifiable": ident.unidentifiable},
+            "correlation": np.where(np.isfinite(self.correlation), self.correlation,
+                                    0.0)[:n_free, :n_free].tolist(),
+            "verdict": self.verdict, "suspect_reasons": list(self.suspect_reasons),
+        }
+
+
+def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
+               method, plant, coulomb_smoothing, iterations, converged,
+               identifiability_tolerance) -> FitResult:
+    n_free = len(free)
+    p = jac_z.shape[1]
+    zp = np.asarray(z)[:n_free]
+    params, starts = unpack(z)
+    values = [float(getattr(params, name)) for name in free]
+    at_bound = tuple(name for name, c, v in zip(free, coordinates, zp, strict=True)
+                     if v <= c.lower or v >= c.upper)
+    # Jacobian columns and covariances in log-parameter (and state) units.
+    scale = np.ones(p)
+    scale[:n_free] = [c.dz_dlog(v) if v > 0 else 1.0
+                      for c, v in zip(coordinates, values, strict=True)]
+    jac = jac_z * scale
+    interior = [i for i, name in enumerate(free) if name not in at_bound]
+    keep_columns = interior + list(range(n_free, p))
+    jac_kept = jac[:, keep_columns]
+
+    # Each (record, channel) block of residuals has its own noise level in normalised
+    # units, so the covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ over
+    # all rows (continuity included) and the meat over the data rows only.
+    rn = np.asarray(r)
+    sizes = [seg.samples for seg in segs for _ in range(len(plant.measured))]
+    edges = np.cumsum([0] + sizes)
+    inflate = edges[-1] / max(edges[-1] - len(keep_columns), 1)
+    meat = np.zeros((len(keep_columns),) * 2)
+    for start, stop in zip(edges[:-1], edges[1:], strict=True):
+        block = jac_kept[start:stop]
+        meat += inflate * float(np.mean(rn[start:stop] ** 2)) * (block.T @ block)
+    ident = _identifiability(jac[:edges[-1], interior], tuple(free[i] for i in interior),
+                             identifiability_tolerance)
+    _, s, vt = np.linalg.svd(jac_kept, full_matrices=False)
+    keep = s > identifiability_tolerance * s[0] if s.size else s > 0
+    inv = (vt[keep].T / s[keep] ** 2) @ vt[keep]
+    kept_cov = inv @ meat @ inv
+    covariance = np.zeros((p, p))
+    covariance[np.ix_(keep_columns, keep_columns)] = kept_cov
+    std_log = np.sqrt(np.clip(np.diag(covariance), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        correlation = covariance / np.outer(std_log, std_log)
+
+    unidentified = {name for combo in ident.unidentifiable for name, e in combo.items()
+                    if abs(e) > 0.1}
+    std: dict[str, float | None] = {}
+    ci95: dict[str, tuple[float, float] | None] = {}
+    for name in PARAM_NAMES:
+        if name in free and name not in unidentified and name not in at_bound:
+            i = free.index(name)
+            value, spread = values[i], float(std_log[i])
+            if coordinates[i].signed:  # the column was in z units: spread is of p/unit
+                unit = coordinates[i].unit
+                std[name] = unit * spread
+                ci95[name] = (max(value - Z95 * unit * spread, unit * coordinates[i].lower),
+                              min(value + Z95 * unit * spread, unit * coordinates[i].upper))
+                continue
+            std[name] = value * spread
+            if coordinates[i].log:
+                ci95[name] = (value * math.exp(-Z95 * spread), value * math.exp(Z95 * spread))
+            else:  # normal, cut at the bounds
+                unit = coordinates[i].unit
+                ci95[name] = (max(value * (1 - Z95 * spread), unit * coordinates[i].lower),
+                              min(value * (1 + Z95 * spread), unit * coordinates[i].upper))
+        else:
+            std[name], ci95[name] = None, None
+    scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
+                        coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
+    states, fits, white = (list(column) for column in zip(*scores, strict=True))
+    return FitResult(
+        params=jax.tree.map(lambda v: float(v), params), free=free, std=std, ci95=ci95,
+        at_bound=at_bound, covariance=covariance, correlation=correlation,
+        x0=[np.asarray(x[0]) for x in starts], states=states, fit_percent=fits,
+        whiteness=white, loss=loss, iterations=iterations, converged=converged,
+        segments=[int(seg.u.shape[0]) for seg in segs], identifiability=ident,
+        plant=plant.spec,
+    )
+
+
+def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -> Identifiability:
+    if not free:
+        return Identifiability(np.zeros(0), 1.0, tolerance, [])
+    norms = np.linalg.norm(jac, axis=0)
+    if np.any(norms == 0):
+        zero = [free[i] for i in np.flatnonzero(norms == 0)]
+        s = np.linalg.svd(jac, compute_uv=False)
+        return Identifiability(s, math.inf, tolerance, [{name: 1.0} for name in zero])
+    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    condition = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+    combos = []
+    for k in np.flatnonzero(s < tolerance * s[0]):
+        v = vt[k] / vt[k][np.argmax(np.abs(vt[k]))]
+        combos.append({name: round(float(e), 3) for name, e in zip(free, v, strict=True)
+                       if abs(e) > 1e-3})
+    return Identifiability(s, condition, tolerance, combos)
+
+
+def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
+    """Simulate one record from ``x0``; its states (N, n), FIT % and residual whiteness per
+    measured channel."""
+    traj = simulate(params, u, dt=dt, x0=x0, method=method, plant=plant,
+                    coulomb_smoothing=coulomb_smoothing)
+    x = np.asarray(traj.x)
+    y = np.asarray(y)
+    fitted = [np.asarray(traj.output(name)) for name in plant.measured]
+    fits = {c: float(fit_percent(y[i], fitted[i])) for i, c in enumerate(plant.measured)}
+    white = {c: whiteness(y[i] - fitted[i], lags=min(25, y.shape[1] - 3))
+             for i, c in enumerate(plant.measured)}
+    return x, fits, white
