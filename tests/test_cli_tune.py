@@ -9,8 +9,9 @@ from sysid.cli import main
 
 def test_tune_nominal_json_and_plot(tmp_path, capsys):
     out, fig = tmp_path / "t.json", tmp_path / "t.png"
-    assert main(["tune", "--params", "quanser2010", "--json", str(out), "--plot",
-                 str(fig)]) == 0
+    # a coarse search (the library's own tests tune to the default 2 ms)
+    assert main(["tune", "--params", "quanser2010", "--tolerance", "0.05", "--json", str(out),
+                 "--plot", str(fig)]) == 0
     captured = capsys.readouterr()
     assert "settling target" in captured.err  # progress
     assert "LQR" in captured.out and "tuned" in captured.out and "meets" in captured.out
@@ -58,6 +59,7 @@ def test_tune_robust_with_a_fixed_shaper(tmp_path, capsys):
     (["--vmax", "-3"], "--vmax"),
     (["--max-alpha-deg", "nan"], "--max-alpha-deg"),
     (["--horizon", "0.01"], "--horizon"),
+    (["--tolerance", "0"], "--tolerance"),
     (["--shaper", "magic"], "--shaper"),
     (["--set", "Jl=0"], "Jl"),
     (["--json", "/nonexistent/x.json"], "does not exist"),

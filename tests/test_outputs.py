@@ -364,8 +364,12 @@ def test_two_runs_into_one_output_the_second_fails_before_computing(slow_fit_fol
     shutil.copy(slow_fit_folder / "small.csv", folder / "b.csv")
     first = _sysid("fit", "a.csv", "--init", "quanser2010", "--out", "out", cwd=folder)
     _wait_for(first, "fitting")  # its lock on out is held from before this line
-    second = _sysid("fit", "b.csv", "--init", "quanser2010", "--out", "out", cwd=folder)
-    out_b, err_b = second.communicate(timeout=120)
+    first.send_signal(signal.SIGSTOP)  # held mid-fit however fast this host compiles and fits
+    try:
+        second = _sysid("fit", "b.csv", "--init", "quanser2010", "--out", "out", cwd=folder)
+        out_b, err_b = second.communicate(timeout=120)
+    finally:
+        first.send_signal(signal.SIGCONT)
     first.communicate(timeout=300)
     assert first.returncode == 0
     assert second.returncode == 2

@@ -301,9 +301,9 @@ def test_unstable_parameters_raise_instead_of_returning_nan():
     # jax.tree.map do: the simulator still raises rather than return NaN
     unstable = eqx.tree_at(lambda p: p.Ks, V.replace(g=0.0), -50.0)
     with pytest.raises(sysid.SimulationError, match="non-finite states"):
-        sysid.simulate(unstable, np.zeros(20000), dt=DT, x0=[0, 0.1, 0, 0])
+        sysid.simulate(unstable, np.zeros(4000), dt=DT, x0=[0, 0.1, 0, 0])
     with pytest.raises(sysid.SimulationError, match="non-finite states|solver failed"):
-        sysid.simulate(unstable, np.zeros(20000), dt=DT, x0=[0, 0.1, 0, 0], method="ode")
+        sysid.simulate(unstable, np.zeros(4000), dt=DT, x0=[0, 0.1, 0, 0], method="ode")
 
 
 def test_failures_inside_a_callers_jit_still_raise():

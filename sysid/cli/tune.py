@@ -60,6 +60,9 @@ def register(commands) -> None:
                      help="limit on the tip overshoot (default %(default)g %%)")
     tun.add_argument("--horizon", type=float, default=1.5, metavar="S",
                      help="simulated time after the step (default %(default)g s)")
+    tun.add_argument("--tolerance", type=float, default=0.002, metavar="S",
+                     help="stop the search once the shortest settling time is bracketed "
+                     "within S seconds (default %(default)g s; e.g. 0.05 for a quick draft)")
     tun.add_argument("--velocity", choices=control.VELOCITIES, default="exact",
                      help="rates fed back: exact, or the rig's 50 Hz dirty derivative")
     tun.add_argument("--method", choices=control.METHODS, default="zoh",
@@ -102,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     check_positive(args.max_alpha_deg, "--max-alpha-deg", "degrees")
     check_positive(args.max_overshoot_pct, "--max-overshoot-pct", "percent")
     check_positive(args.horizon, "--horizon", "seconds")
+    check_positive(args.tolerance, "--tolerance", "seconds")
     if args.horizon < 20 * args.dt:
         raise CommandError(f"--horizon {args.horizon:g} s is shorter than 20 samples of --dt")
     spreads = _spreads(args.robust) if args.robust else None
@@ -147,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
                               vmax=args.vmax, horizon=args.horizon,
                               max_alpha_deg=args.max_alpha_deg,
                               max_overshoot_pct=args.max_overshoot_pct,
-                              velocity=args.velocity, method=args.method, shaper=shaper,
+                              tolerance=args.tolerance, velocity=args.velocity,
+                              method=args.method, shaper=shaper,
                               co_design=args.shaper == "robust", progress=show,
                               max_samples=max_samples(args))
     except sysid.SimulationError as err:
