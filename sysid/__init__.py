@@ -90,6 +90,10 @@ from .plants import FlexLink as FlexLink
 from .plants import Plant as Plant
 from .plants import get_plant as get_plant
 from .progress import Progress as Progress
+from .select import Candidate as Candidate
+from .select import CandidateResult as CandidateResult
+from .select import Selection as Selection
+from .select import select as select
 from .shaping import Shaper as Shaper
 from .shaping import ShaperDesign as ShaperDesign
 from .simulate import Trajectory as Trajectory

@@ -157,7 +157,8 @@ def load_experiment(
     units: str = "rad",
     time_tolerance: float = TIME_TOLERANCE,
 ) -> Experiment:
-    """Read a log: ``.csv`` (header row), ``.npz`` (named arrays) or ``.mat`` (variables).
+    """Read a log: ``.csv`` (header row), ``.npz`` (named arrays) or ``.mat`` (variables),
+    or a folder of the Quanser flexible-link ``.mat`` files (:func:`load_quanser_flexlink`).
 
     ``columns`` maps our names t, u, theta, alpha to the file's column, array or variable
     names (a mapping or ``"t=time,u=Vm,..."``; unmapped names are looked up as they are).
@@ -166,6 +167,8 @@ def load_experiment(
     ``time_tolerance``. Raises :class:`DataError`.
     """
     path = Path(path)
+    if path.is_dir() and (path / "data_vm.mat").is_file():
+        return load_quanser_flexlink(path)
     if units not in ANGLE_UNITS:
         raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}",
                         argument="units")
@@ -195,6 +198,30 @@ def load_experiment(
     if sidecar is not None:
         metadata["sidecar"] = sidecar
     return Experiment(**signals, dt=dt, metadata=metadata)
+
+
+def crop(record: Experiment, start: float | None = None, stop: float | None = None
+         ) -> Experiment:
+    """The samples of ``record`` with ``start`` ≤ t − t₀ < ``stop`` [s after its first
+    sample; None: from the first, to the last], its time re-zeroed. ``metadata["crop"]``
+    records the window; an empty or reversed window raises :class:`DataError`."""
+    elapsed = np.asarray(record.t) - record.t[0]
+    low = 0.0 if start is None else float(start)
+    high = math.inf if stop is None else float(stop)
+    where = str(record.metadata.get("source", "record"))
+    if not (math.isfinite(low) and low >= 0 and high > low):
+        raise DataError(f"{where}: crop {low:g}:{high:g} s must satisfy 0 <= start < stop",
+                        argument="crop")
+    keep = (elapsed >= low - 1e-9 * record.dt) & (elapsed < high - 1e-9 * record.dt)
+    if keep.sum() < 2:
+        raise DataError(f"{where}: crop {low:g}:{high:g} s keeps {int(keep.sum())} of the "
+                        f"record's {elapsed[-1] + record.dt:g} s of samples", argument="crop")
+    metadata = {key: value[keep] if isinstance(value, np.ndarray) and value.shape == keep.shape
+                else value for key, value in record.metadata.items()}  # e.g. theta_ref
+    metadata["crop"] = [low, None if math.isinf(high) else high]
+    t = np.asarray(record.t)[keep]
+    return dataclasses.replace(record, t=t - t[0], u=record.u[keep], theta=record.theta[keep],
+                               alpha=record.alpha[keep], metadata=metadata)
 
 
 def sidecar_path(path: str | os.PathLike) -> Path:

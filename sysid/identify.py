@@ -108,8 +108,10 @@ def fit(
       higher mode's frequency scaled by each of these factors (stiffness × factor²;
       :data:`MODE_SEARCH_SCALES` spans ×0.6 … ×1.6), each with
       :data:`MODE_SEARCH_ITERATIONS` LM iterations of all free parameters, mode by mode,
-      and goes on from the lowest loss. None or () turns it off; a plant without higher
-      modes (flexjoint) never searches.
+      and goes on from the lowest loss. The search runs on the exact ZOH of the linear
+      model with the nonlinear-only parameters (Tc) held, whatever ``method`` the final fit
+      uses, and the Adam warm start is skipped (the search's short fits are one). None or
+      () turns it off; a plant without higher modes (flexjoint) never searches.
     - ``progress`` is called with a :class:`~sysid.progress.Progress` (task ``"fit"``)
       every Adam step and LM iteration (stage ``"mode search"`` for the search's
       candidates, with ``detail`` naming the parameter and factor).
@@ -134,6 +136,10 @@ def fit(
     if unused:
         raise ValueError(f"free: plant {plant.spec} does not use parameter {unused[0]!r} "
                          f"(it reads {', '.join(plant.param_names)})")
+    nonlinear_only = [name for name in free if name in plant.nonlinear_parameters]
+    if nonlinear_only and method != "ode":
+        raise ValueError(f"free: {nonlinear_only[0]!r} acts only in the nonlinear model; fit it "
+                         "with the nonlinear method (method='ode', --method ode)")
     if segment_duration is not None and not segment_duration > 0:
         raise ValueError(f"segment_duration must be positive, got {segment_duration}")
     if not continuity_weight >= 0:
@@ -144,8 +150,11 @@ def fit(
     groups = [group for group in plant.higher_mode_parameters if group[0] in free]
     if mode_search and groups:
         def staged_fit(candidate, names, iterations):
+            # on the exact ZOH of the linear model whatever the final method: the search
+            # only has to find each mode's basin, and a nonlinear fit per trial costs minutes
+            names = tuple(n for n in names if n not in plant.nonlinear_parameters)
             return fit(records, candidate, free=names, bounds={k: v for k, v in (
-                           bounds or {}).items() if k in names}, method=method,
+                           bounds or {}).items() if k in names}, method="zoh",
                        estimate_x0=estimate_x0, segment_duration=segment_duration,
                        continuity_weight=continuity_weight,
                        coulomb_smoothing=coulomb_smoothing, warm_start_steps=0,
@@ -155,6 +164,7 @@ def fit(
         init = _search_mode_frequencies(staged_fit, init, free, groups, tuple(mode_search),
                                         max_iterations=max_iterations, bounds=bounds,
                                         progress=progress)
+        warm_start_steps = 0  # the search's LM fits are the warm start
     coordinates = _coordinates(free, init, bounds)
     if not free and not estimate_x0:
         raise ValueError("nothing to fit: no free parameter and estimate_x0=False")
@@ -243,10 +253,16 @@ def _warm_start(objective: _Objective, z, current: float, *, steps: int,
     return best_z, current, r
 
 
+CHI2_GAIN = 0.01
+"""LM stops once an iteration lowers χ² (the loss over the residual variance) by less than
+this: a hundredth of what moving the estimate by one standard error costs."""
+
+
 def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free: int,
                          max_iterations: int, tolerance: float, progress):
     """Levenberg–Marquardt on the exact Jacobian from z until the relative decrease of the
-    loss and the step are below ``tolerance``: (z, loss, residuals, iterations,
+    loss or the step is below ``tolerance``, or χ² falls by less than
+    :data:`CHI2_GAIN`: (z, loss, residuals, iterations,
     converged)."""
     damping = 1e-3
     converged = False
@@ -284,7 +300,15 @@ def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free:
                 break
         if progress is not None:
             progress(Progress("fit", "lm", iterations, current, {"damping": damping}))
-        if decrease < tolerance or np.max(np.abs(step)) < math.sqrt(tolerance):
+        # The decrease in χ² units, 2 Δloss / s² with s² = ‖r‖²/(m − unknowns): moving the
+        # estimate by one standard error (the fit's own covariance) changes χ² by 1, so an
+        # iteration that gains less than CHI2_GAIN of that changes no reported number. On
+        # real data with model error the loss otherwise creeps down a flat valley for a
+        # hundred iterations.
+        spread = 2 * current / max(rn.size - step.size, 1)
+        gain = 2 * decrease * current / max(spread, 1e-300)
+        if (decrease < tolerance or np.max(np.abs(step)) < math.sqrt(tolerance)
+                or 0 < gain < CHI2_GAIN):
             converged = True
             break
     return z, current, r, iterations, converged

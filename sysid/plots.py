@@ -88,6 +88,41 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
     fig.savefig(path, format="png", dpi=dpi)
 
 
+def plot_candidates(records, predictions, path: str | os.PathLike, *, title: str | None = None,
+                    dpi: int = 90) -> None:
+    """Write a PNG of several models' open-loop predictions over measured records.
+
+    ``predictions`` maps a label to one (N, ≥ 2) array per record whose first two columns
+    are θ and α as measured [rad]. One column per record: θ [deg], α [deg], and each
+    model's α residual [deg].
+    """
+    fig = Figure(figsize=(5.5 * len(records) + 1.0, 7.5), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(3, len(records), sharex="col", squeeze=False))
+    for k, record in enumerate(records):
+        t = np.asarray(record.t)
+        theta, alpha = np.degrees(np.asarray(record.theta)), np.degrees(np.asarray(record.alpha))
+        ax_theta, ax_alpha, ax_res = axes[:, k]
+        ax_theta.plot(t, theta, color="0.6", lw=2.0, label="measured")
+        ax_alpha.plot(t, alpha, color="0.6", lw=2.0, label="measured")
+        for label, series in predictions.items():
+            x = np.degrees(np.asarray(series[k]))
+            ax_theta.plot(t, x[:, 0], "--", lw=1.0, label=label)
+            line, = ax_alpha.plot(t, x[:, 1], "--", lw=1.0, label=label)
+            ax_res.plot(t, alpha - x[:, 1], lw=0.8, color=line.get_color(), label=label)
+        ax_theta.set_ylabel("hub θ [deg]")
+        ax_alpha.set_ylabel("deflection α [deg]")
+        ax_res.set_ylabel("α residual [deg]")
+        ax_res.set_xlabel("time t [s]")
+        ax_theta.legend(loc="best", fontsize="x-small")
+        ax_theta.set_title(os.path.basename(str(record.metadata.get("source", f"record {k}"))),
+                           fontsize="small")
+        for ax in (ax_theta, ax_alpha, ax_res):
+            ax.grid(True, alpha=0.3)
+    if title is not None:
+        fig.suptitle(title, fontsize="medium")
+    fig.savefig(path, format="png", dpi=dpi)
+
+
 _OUTPUT_LABELS = {"theta": "V → hub θ", "alpha": "V → deflection α", "tip": "V → tip θ + α"}
 
 

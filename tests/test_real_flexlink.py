@@ -1,5 +1,5 @@
 """The real SRV02 flexible-link log (read from ../shared, skipped when it is not there):
-fit on the first half, open-loop validation on the second."""
+structure selection from the CLI exactly as the README documents it, both splits."""
 
 import importlib.util
 import json
@@ -7,23 +7,49 @@ from pathlib import Path
 
 import pytest
 
+from sysid.cli import main
+
 SCRIPT = Path(__file__).parents[1] / "experiments" / "real_flexlink.py"
 spec = importlib.util.spec_from_file_location("real_flexlink", SCRIPT)
 real_flexlink = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(real_flexlink)
+RIG = real_flexlink.DEFAULT_DATA
+needs_log = pytest.mark.skipif(not RIG.is_dir(), reason="no ../shared/data/real")
+
+# the README's command (its rig constants as --set; the second mode's guess as in
+# experiments/real_flexlink.py)
+START = ("Jh=2.084e-3,Jl=3.804e-3,Ks=1.3,Beq=0.015,m=0.065,h=0.2095,Tc=0.01,"
+         "Jl2=3.804e-4,Ks2=5.42,Bl2=2.72e-3,c2=1")
+CANDIDATES = ("flexjoint free=Ks,Jl,Km,Kt,Tc; "
+              "flexlink:2 free=Ks,Jl,Km,Kt,Tc,u0,gs,Ks2,Jl2,c2 delay=1")
 
 
-@pytest.mark.skipif(not real_flexlink.DEFAULT_DATA.is_dir(), reason="no ../shared/data/real")
-def test_real_log_fit_validates_open_loop(tmp_path):
-    numbers = tmp_path / "real.json"
-    assert real_flexlink.main(["--out", str(tmp_path / "real.png"), "--json", str(numbers)]) == 0
-    result = json.loads(numbers.read_text())
-    # Measured 89.9 / 84.2 % on the fitted half and 91.9 / 84.9 % on the validation half.
-    assert result["fit_percent"]["theta"] > 88 and result["fit_percent"]["alpha"] > 82
-    assert result["validation_fit_percent"]["theta"] > 90
-    assert result["validation_fit_percent"]["alpha"] > 83
-    assert 1.0 < result["params"]["Ks"] < 1.6 and result["params"]["Tc"] > 0.01
-    assert (tmp_path / "real.png").read_bytes()[:4] == b"\x89PNG"
+@pytest.fixture(scope="module", params=[("@0:2.5", "@2.5:"), ("@2.5:", "@0:2.5")],
+                ids=["first-half", "second-half"])
+def selection(request, tmp_path_factory):
+    fitted, held = request.param
+    out = tmp_path_factory.mktemp("select") / "out"
+    status = main(["select", f"{RIG}{fitted}", "--validate", f"{RIG}{held}", "--init",
+                   "quanser2010", "--set", START, "--candidates", CANDIDATES,
+                   "--no-cross-check", "--out", str(out)])
+    assert status == 0
+    return json.loads((out / "select.json").read_text())
+
+
+@needs_log
+def test_the_two_mode_link_is_chosen_and_holds_90_percent_on_held_out_data(selection):
+    best, baseline = selection["ranked"]
+    assert best["plant"] == "flexlink:2" and baseline["plant"] == "flexjoint"
+    held = best["held_out_fit_percent"]
+    assert held["theta"] >= 90 and held["alpha"] >= 90  # the issue's target, both splits
+    assert held["alpha"] > baseline["held_out_fit_percent"]["alpha"] + 3
+    rest = best["held_out_fit_percent_from_rest"]
+    assert rest["theta"] > 80 and rest["alpha"] > 80
+    assert best["unphysical"] == [] and best["converged"]
+    values = {k: v["value"] for k, v in best["params"].items()}
+    assert 1.0 < values["Ks"] < 3.0 and values["Tc"] > 0.005 and 1.0 < values["gs"] < 1.5
+    f2 = (values["Ks2"] / values["Jl2"]) ** 0.5 / (2 * 3.141592653589793)
+    assert 15 < f2 < 25  # the second bending mode near 20 Hz (MODEL.md §9)
 
 
 def test_missing_folder_is_skipped_cleanly(tmp_path, capsys):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import signal
 import sys
 from collections.abc import Callable, Iterable, Mapping
@@ -288,6 +289,39 @@ def initial_state(text: str | None, plant: sysid.Plant = sysid.FLEXJOINT) -> np.
             raise CommandError(f"--x0 {text!r}: {name} {field!r} is not finite")
         values.append(value)
     return np.array(values)
+
+
+_WINDOW = re.compile(r"^(.*)@([^@:/]*):([^@:/]*)$")
+
+
+def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
+    """The logs named by ``texts``, each ``PATH`` or ``PATH@START:STOP`` (a crop in seconds
+    after the log's first sample; either side may be empty), read with ``--columns`` and
+    ``--units``."""
+    try:
+        columns = data.parse_columns(args.columns) if args.columns else None
+    except data.DataError as err:
+        raise CommandError(f"--columns: {err}") from None
+    records = []
+    for text in texts:
+        match = _WINDOW.match(text)
+        path, window = (match.group(1), match.groups()[1:]) if match and not Path(
+            text).exists() else (text, None)
+        bounds = None
+        if window is not None:
+            try:
+                bounds = [float(v) if v else None for v in window]
+            except ValueError:
+                raise CommandError(f"{flag} {text}: the crop START:STOP must be numbers of "
+                                   "seconds") from None
+        try:
+            record = data.load_experiment(path, columns=columns, units=args.units)
+            if bounds is not None:
+                record = data.crop(record, *bounds)
+        except data.DataError as err:
+            raise CommandError(str(err)) from None
+        records.append(record)
+    return records
 
 
 def add_plant_argument(command: argparse.ArgumentParser) -> None:

@@ -115,6 +115,12 @@ class Plant(eqx.Module):
         return 0
 
     @property
+    def nonlinear_parameters(self) -> tuple[str, ...]:
+        """The parameters that act only in the nonlinear model (absent from
+        :meth:`linear_model`), which a fit can move only with ``method="ode"``."""
+        return ()
+
+    @property
     def higher_mode_parameters(self) -> tuple[tuple[str, ...], ...]:
         """Per flexible mode beyond the first, the parameters only that mode uses, the first
         of which sets its frequency as √p; :func:`sysid.fit` first fits without them, then

@@ -103,6 +103,12 @@ class FlexLink(Plant):
         return self.modes
 
     @property
+    def nonlinear_parameters(self) -> tuple[str, ...]:
+        """The hub's Coulomb friction (tanh-smoothed; zero slope at rest, so the linear
+        model has no trace of it)."""
+        return ("Tc",)
+
+    @property
     def higher_mode_parameters(self) -> tuple[tuple[str, ...], ...]:
         """(Ks_i, Jl_i, Bl_i, c_i) of each mode i = 2 … N."""
         return tuple((f"Ks{i}", f"Jl{i}", f"Bl{i}", f"c{i}") for i in range(2, self.modes + 1))

@@ -1,0 +1,169 @@
+"""``sysid select``: fit candidate structures and rank them on held-out records
+(DIR/select.json, DIR/select.png, DIR/params.json of the chosen one)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import sysid
+
+from .. import data
+from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate
+from ._common import (
+    CommandError,
+    add_output_options,
+    commit_folder,
+    max_samples,
+    parameters,
+    plan_folder,
+    read_logs,
+)
+
+
+def register(commands) -> None:
+    sel = commands.add_parser(
+        "select", help="fit candidate model structures and rank them on held-out logs",
+        description="Fit each candidate structure to the DATA logs and rank them by open-loop "
+        "FIT on the --validate logs (mean over logs and channels, from estimated initial "
+        "states); among candidates within --fit-margin points of the best, the lowest "
+        "information criterion wins. A log may be cropped as PATH@START:STOP (seconds; either "
+        "side may be empty). Writes DIR/select.json, DIR/select.png (the best three on the "
+        "validation logs) and DIR/params.json (the chosen fit, usable by --params/--init).",
+    )
+    sel.set_defaults(handler=run, prog=sel.prog)
+    sel.add_argument("data", nargs="+", metavar="DATA",
+                     help="estimation logs (.csv, .npz, .mat, or a Quanser flexible-link "
+                     "folder), each optionally PATH@START:STOP")
+    sel.add_argument("--validate", nargs="+", required=True, metavar="DATA",
+                     help="held-out logs the candidates are ranked on (same forms as DATA)")
+    sel.add_argument("--init", required=True, metavar="SET|PATH.json",
+                     help="starting parameters shared by the candidates (a named set or JSON)")
+    sel.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="override starting parameters (SI), e.g. Ks2=6,Jl2=4e-4,c2=1")
+    sel.add_argument("--candidates", required=True, metavar="SPEC[;SPEC…]",
+                     help="';'-separated candidates, each 'PLANT [free=A,B,…] [delay=D|LO:HI] "
+                     "[method=zoh|ode] [NAME=VALUE …]', e.g. 'flexjoint free=Ks,Jl,Km,Kt,Tc; "
+                     "flexlink:2 free=Ks,Jl,Km,Kt,Tc,u0,gs,Ks2,Jl2,c2 delay=0:2'; the nonlinear "
+                     "method is used where Tc is free")
+    sel.add_argument("--criterion", choices=CRITERIA, default="aic",
+                     help="information criterion on the estimation logs (default %(default)s)")
+    sel.add_argument("--fit-margin", type=float, default=DEFAULT_FIT_MARGIN, metavar="PCT",
+                     help="held-out FIT points within which the criterion decides (default "
+                     "%(default)g)")
+    sel.add_argument("--no-cross-check", action="store_true",
+                     help="skip refitting each candidate on the validation logs (the check "
+                     "that each mode's frequency is reproducible)")
+    sel.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
+                     help="column names in the logs when they differ from t,u,theta,alpha")
+    sel.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
+                     help="angle unit in the logs (default rad)")
+    sel.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_output_options(sel, folder=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.fit_margin) and args.fit_margin >= 0):
+        raise CommandError(f"--fit-margin must be a finite number >= 0, got {args.fit_margin:g}")
+    params, label, _ = parameters(args.init, args.set, flag="--init")
+    try:
+        candidates = [Candidate.parse(text) for text in args.candidates.split(";")
+                      if text.strip()]
+    except sysid.ArgumentError as err:
+        raise CommandError(f"--candidates: {err}") from None
+    if not candidates:
+        raise CommandError("--candidates: name at least one candidate")
+    records = read_logs(args.data, args, flag="DATA")
+    checks = read_logs(args.validate, args, flag="--validate")
+    inputs = [text.rsplit("@", 1)[0] if "@" in text else text
+              for text in [*args.data, *args.validate]]
+    if args.init not in sysid.NAMED_SETS:
+        inputs.append(args.init)
+    target = plan_folder(args.out, "--out", force=args.force, command="select", inputs=inputs)
+    limit = max_samples(args)
+    for candidate in candidates:  # every candidate's work bounded and its start checked first
+        plant = sysid.get_plant(candidate.plant)
+        start = params.replace(**dict(candidate.settings)) if candidate.settings else params
+        try:
+            plant.check_params(start, source=f"candidate {candidate.describe()!r}")
+            sysid.fit_checks.check_records([*records, *checks], start, free=candidate.free,
+                                           plant=plant, max_samples=limit)
+        except sysid.SysidError as err:
+            raise CommandError(f"--candidates: {err}") from None
+    print(f"selecting among {len(candidates)} candidate(s) on {len(records)} estimation and "
+          f"{len(checks)} validation log(s) ...", flush=True)
+    try:
+        selection = sysid.select(records, candidates, init=params, validate=checks,
+                                 criterion=args.criterion, fit_margin=args.fit_margin,
+                                 cross_check=not args.no_cross_check, progress=_show_progress,
+                                 max_samples=limit)
+    except (ValueError, sysid.ArgumentError) as err:
+        raise CommandError(str(err)) from None
+    except sysid.FitError as err:
+        raise CommandError(f"fit failed: {err}", status=1) from None
+    print(selection_table(selection))
+    _write(target, selection, checks, args, title=label)
+    print(f"wrote {args.out}/select.json, select.png and params.json")
+    return 0
+
+
+def selection_table(selection: sysid.Selection) -> str:
+    """The ranked candidates, one line each, with what was found unphysical under them."""
+    channels = list(selection.best.held_out)
+    head = (f"{'rank':<5}{'candidate':<58}{'delay':>6}"
+            + "".join(f"{'held-out ' + c:>17}" for c in channels)
+            + "".join(f"{'from rest ' + c:>17}" for c in channels)
+            + f"{selection.criterion.upper():>12}{'fit s':>8}")
+    lines = [head]
+    for rank, r in enumerate(selection.ranked, start=1):
+        name = r.candidate.describe()
+        name = name if len(name) <= 56 else name[:53] + "..."
+        lines.append(f"{rank:<5}{name:<58}{r.delay:>6}"
+                     + "".join(f"{r.held_out[c]:>16.1f}%" for c in channels)
+                     + "".join(f"{r.held_out_from_rest[c]:>16.1f}%" for c in channels)
+                     + f"{r.criteria[selection.criterion]:>12.5g}{r.seconds:>8.1f}")
+        for finding in r.unphysical:
+            lines.append(f"{'':5}unphysical: {finding}")
+    best = selection.best
+    lines.append(f"chosen: {best.candidate.describe()} (delay {best.delay})")
+    for name in best.candidate.free:
+        value = float(getattr(best.fit.params, name))
+        ci = best.fit.ci95.get(name)
+        interval = "no interval" if ci is None else f"95 % interval {ci[0]:.5g} … {ci[1]:.5g}"
+        lines.append(f"  {name:<4} = {value:.5g}  ({interval})")
+    return "\n".join(lines)
+
+
+def _show_progress(report: sysid.Progress) -> None:
+    """One line on stderr per LM iteration."""
+    if report.stage == "lm":
+        print(f"  {report.detail.get('candidate', '')}: LM {report.iteration:3d}: loss "
+              f"{report.loss:.6g}", file=sys.stderr, flush=True)
+
+
+def _write(target, selection, checks, args, *, title: str) -> None:
+    from ..plots import plot_candidates
+
+    document = {**selection.to_dict(), "data": list(args.data), "validate": list(args.validate),
+                "init": title, "sysid_version": sysid.__version__}
+    best = selection.best
+
+    def fill(folder: Path) -> None:
+        (folder / "select.json").write_text(json.dumps(document, indent=2) + "\n")
+        sysid.save_params(best.fit.params, folder / "params.json", plant=best.candidate.plant)
+        shown = {}
+        for rank, r in enumerate(selection.ranked[:3], start=1):
+            plant = sysid.get_plant(r.candidate.plant)
+            shown[f"{rank}. {r.candidate.plant}, {len(r.candidate.free)} free, d={r.delay} "
+                  f"({r.score:.1f} %)"] = [
+                np.stack([np.asarray(plant.outputs(r.fit.params, x))[:, plant.output_names.index(c)]
+                          for c in plant.measured], axis=1) for x in r.validation.states]
+        plot_candidates(checks, shown, folder / "select.png",
+                        title="held-out logs: the best three candidates, open loop")
+
+    commit_folder(target, fill)
