@@ -301,7 +301,7 @@ def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
     try:
         columns = data.parse_columns(args.columns) if args.columns else None
     except data.DataError as err:
-        raise CommandError(f"--columns: {err}") from None
+        raise CommandError(str(err)) from None
     records = []
     for text in texts:
         match = _WINDOW.match(text)

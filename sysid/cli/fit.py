@@ -23,6 +23,7 @@ from ._common import (
     max_samples,
     parameters,
     plan_folder,
+    read_logs,
 )
 
 SUSPECT_STATUS = 3
@@ -38,7 +39,9 @@ def register(commands) -> None:
         "(usable by --params/--init) and DIR/fit.png.",
     )
     fit.set_defaults(handler=run, prog=fit.prog)
-    fit.add_argument("data", nargs="+", metavar="DATA", help="log files (.csv, .npz, .mat)")
+    fit.add_argument("data", nargs="+", metavar="DATA",
+                     help="log files (.csv, .npz, .mat, or a Quanser flexible-link folder), "
+                     "each optionally cropped as PATH@START:STOP (seconds)")
     fit.add_argument("--init", required=True, metavar="SET|PATH.json",
                      help="starting parameters: a named set or a JSON file")
     fit.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
@@ -81,16 +84,12 @@ def run(args: argparse.Namespace) -> int:
     if unknown or not free:
         raise CommandError(f"--free {args.free!r}: unknown parameter {unknown[0]!r}"
                            if unknown else "--free: name at least one parameter")
-    try:
-        columns = data.parse_columns(args.columns) if args.columns else None
-        records = [data.load_experiment(p, columns=columns, units=args.units) for p in args.data]
-        checks = [data.load_experiment(p, columns=columns, units=args.units)
-                  for p in args.validate]
-    except data.DataError as err:
-        raise CommandError(str(err)) from None
-    inputs = [*args.data, *args.validate, *(
-        [args.init] if args.init not in sysid.NAMED_SETS else [])]
-    inputs += [str(data.sidecar_path(p)) for p in [*args.data, *args.validate]]
+    records = read_logs(args.data, args, flag="DATA")
+    checks = read_logs(args.validate, args, flag="--validate")
+    sources = [str(r.metadata.get("source", text)) for r, text in
+               zip([*records, *checks], [*args.data, *args.validate], strict=True)]
+    inputs = [*sources, *([args.init] if args.init not in sysid.NAMED_SETS else [])]
+    inputs += [str(data.sidecar_path(p)) for p in sources]
     target = plan_folder(args.out, "--out", force=args.force, command="fit", inputs=inputs)
     bounds = _bounds(args.bounds, free) if args.bounds else None
     if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):

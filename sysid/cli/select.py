@@ -80,8 +80,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--candidates: name at least one candidate")
     records = read_logs(args.data, args, flag="DATA")
     checks = read_logs(args.validate, args, flag="--validate")
-    inputs = [text.rsplit("@", 1)[0] if "@" in text else text
-              for text in [*args.data, *args.validate]]
+    inputs = [str(r.metadata.get("source", "")) for r in [*records, *checks]]
     if args.init not in sysid.NAMED_SETS:
         inputs.append(args.init)
     target = plan_folder(args.out, "--out", force=args.force, command="select", inputs=inputs)
