@@ -149,21 +149,11 @@ def fit(
     origin = init
     groups = [group for group in plant.higher_mode_parameters if group[0] in free]
     if mode_search and groups:
-        def staged_fit(candidate, names, iterations):
-            # on the exact ZOH of the linear model whatever the final method: the search
-            # only has to find each mode's basin, and a nonlinear fit per trial costs minutes
-            names = tuple(n for n in names if n not in plant.nonlinear_parameters)
-            return fit(records, candidate, free=names, bounds={k: v for k, v in (
-                           bounds or {}).items() if k in names}, method="zoh",
-                       estimate_x0=estimate_x0, segment_duration=segment_duration,
-                       continuity_weight=continuity_weight,
-                       coulomb_smoothing=coulomb_smoothing, warm_start_steps=0,
-                       max_iterations=iterations, tolerance=tolerance,
-                       max_samples=max_samples, plant=plant, mode_search=None)
-
-        init = _search_mode_frequencies(staged_fit, init, free, groups, tuple(mode_search),
-                                        max_iterations=max_iterations, bounds=bounds,
-                                        progress=progress)
+        init = _search_mode_frequencies(
+            records, init, free, groups, tuple(mode_search), plant=plant, bounds=bounds,
+            estimate_x0=estimate_x0, segment_duration=segment_duration,
+            continuity_weight=continuity_weight, coulomb_smoothing=coulomb_smoothing,
+            max_iterations=max_iterations, tolerance=tolerance, progress=progress)
         warm_start_steps = 0  # the search's LM fits are the warm start
     coordinates = _coordinates(free, init, bounds)
     if not free and not estimate_x0:
@@ -259,16 +249,18 @@ this: a hundredth of what moving the estimate by one standard error costs."""
 
 
 def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free: int,
-                         max_iterations: int, tolerance: float, progress):
+                         max_iterations: int, tolerance: float, progress, held=()):
     """Levenberg–Marquardt on the exact Jacobian from z until the relative decrease of the
     loss or the step is below ``tolerance``, or χ² falls by less than
     :data:`CHI2_GAIN`: (z, loss, residuals, iterations,
-    converged)."""
+    converged). The parameter coordinates at the indices ``held`` do not move (their
+    Jacobian columns are dropped), so one compiled objective serves fits of subsets."""
+    active = np.setdiff1d(np.arange(np.size(z)), np.asarray(held, dtype=int))
     damping = 1e-3
     converged = False
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007
-        jac = np.asarray(objective.linearize(z)[0])
+        jac = np.asarray(objective.linearize(z)[0])[:, active]
         rn = np.asarray(r)
         gradient = jac.T @ rn
         hessian = jac.T @ jac
@@ -276,7 +268,8 @@ def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free:
         diag[diag <= 0] = 1.0
         while True:
             try:
-                step = np.linalg.solve(hessian + damping * np.diag(diag), -gradient)
+                step = np.zeros(np.size(z))
+                step[active] = np.linalg.solve(hessian + damping * np.diag(diag), -gradient)
             except np.linalg.LinAlgError:
                 damping *= 10
                 continue
@@ -314,22 +307,54 @@ def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free:
     return z, current, r, iterations, converged
 
 
-def _search_mode_frequencies(staged_fit, init: Params, free: tuple[str, ...], groups,
-                             scales: tuple[float, ...], *, max_iterations: int, bounds,
+def _search_mode_frequencies(records, init: Params, free: tuple[str, ...], groups,
+                             scales: tuple[float, ...], *, plant: Plant, bounds,
+                             estimate_x0: bool, segment_duration, continuity_weight: float,
+                             coulomb_smoothing: float, max_iterations: int, tolerance: float,
                              progress) -> Params:
     """A start for the full fit: first the parameters outside the higher modes' ``groups``
     (the higher modes held at their start), then, mode by mode, that mode's stiffness
     (``group[0]``) scaled by ``scale²`` for every scale with all ``free`` parameters
-    briefly fitted; each mode keeps the lowest-loss short fit."""
-    bounds = dict(bounds or {})
-    held = {name for group in groups for name in group}
-    best = init
-    first = tuple(name for name in free if name not in held)
-    if first:
+    briefly fitted; each mode keeps the lowest-loss short fit.
+
+    All of it runs on the exact ZOH of the linear model with the nonlinear-only parameters
+    held, whatever the final method: the search only has to find each mode's basin, and a
+    nonlinear fit per trial would cost minutes. The short fits share one compiled objective
+    over the searched parameters; the first one holds the mode columns."""
+    names = tuple(n for n in free if n not in plant.nonlinear_parameters)
+    bounds = {k: v for k, v in (bounds or {}).items() if k in names}
+    mode_names = {name for group in groups for name in group}
+    held_first = [i for i, name in enumerate(names) if name in mode_names]
+
+    def short_fit(start: Params, iterations: int, held=()) -> tuple[float, Params]:
+        coordinates = _coordinates(names, start, bounds)
+        segs = [_segment(r, segment_duration, plant, start) for r in records]
+        objective, z = _objective(start, segs, coordinates, free=names, plant=plant,
+                                  method="zoh", estimate_x0=estimate_x0,
+                                  continuity_weight=continuity_weight,
+                                  coulomb_smoothing=coulomb_smoothing)
+        current, r = objective.cost(z)
+        if r is None:
+            return math.inf, start
+        z, current, _, _, _ = _levenberg_marquardt(
+            objective, z, current, r, n_free=len(names), max_iterations=iterations,
+            tolerance=tolerance, progress=None, held=held)
+        if not math.isfinite(current):
+            return math.inf, start
         try:
-            best = staged_fit(init, first, max_iterations).params
-        except FitError:
-            pass
+            fitted = objective.unpack(z)[0]
+            # plain floats, like the start, so every short fit hits one compiled objective
+            params = start.replace(**{n: float(getattr(fitted, n)) for n in names})
+            plant.check_params(params, source="mode search")
+        except ParamsError:
+            return math.inf, start
+        return current, params
+
+    best = init
+    if len(held_first) < len(names):
+        loss, params = short_fit(init, max_iterations, held_first)
+        if math.isfinite(loss):
+            best = params
     for group in groups:
         name = group[0]
         low, high = bounds.get(name, (None, None))
@@ -338,15 +363,13 @@ def _search_mode_frequencies(staged_fit, init: Params, free: tuple[str, ...], gr
             value = float(getattr(best, name)) * float(scale) ** 2
             if (low is not None and value <= low) or (high is not None and value >= high):
                 continue
-            try:
-                result = staged_fit(best.replace(**{name: value}), free,
-                                    MODE_SEARCH_ITERATIONS)
-            except FitError:
+            loss, params = short_fit(best.replace(**{name: value}), MODE_SEARCH_ITERATIONS)
+            if not math.isfinite(loss):
                 continue
             if progress is not None:
-                progress(Progress("fit", "mode search", i + 1, result.loss,
+                progress(Progress("fit", "mode search", i + 1, loss,
                                   {"parameter": name, "scale": float(scale)}))
-            trials.append((result.loss, i, result.params))
+            trials.append((loss, i, params))
         if trials:
             best = min(trials, key=lambda trial: (trial[0], trial[1]))[2]
     return best
