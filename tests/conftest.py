@@ -2,9 +2,10 @@
 one persistent XLA compilation cache for the whole session.
 
 The cache lives in a temporary folder made for this session and removed after it. It is set
-through the environment before JAX is imported, so the notebook kernels and the ``sysid``
-subprocesses the tests start share it with this process: a function that one test, notebook
-or subprocess compiled is loaded, not compiled again, by the next (measured in the README).
+through the environment before JAX is imported, so the pytest-xdist workers (started after
+this file is read, they inherit the environment), the notebook kernels and the ``sysid``
+subprocesses the tests start share it: a function that one test, notebook or subprocess
+compiled is loaded, not compiled again, by the next.
 """
 
 import os
