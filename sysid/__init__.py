@@ -40,7 +40,6 @@ from .data import load_experiment as load_experiment
 from .data import load_quanser_flexlink as load_quanser_flexlink
 from .data import parse_columns as parse_columns
 from .data import save_experiment as save_experiment
-from .data import synthesize as synthesize
 from .errors import ArgumentError as ArgumentError
 from .errors import DataError as DataError
 from .errors import FitError as FitError
@@ -100,5 +99,6 @@ from .simulate import Trajectory as Trajectory
 from .simulate import discretize as discretize
 from .simulate import shard_batch as shard_batch
 from .simulate import simulate as simulate
+from .simulate import synthesize as synthesize
 
 __version__ = "0.1.0"

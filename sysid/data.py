@@ -10,13 +10,10 @@ message naming the file, the column and the (1-based data) row.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
 import os
-import re
-import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,10 +22,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._checks import parse_json
+from .archives import loadmat, read_mat, read_npz, reason, short
 from .errors import ArgumentError
 from .errors import DataError as DataError
-from .params import PARAM_NAMES, Params
-from .simulate import simulate
+from .params import PARAM_NAMES
+from .tables import DELIMITERS, TEXT_SUFFIXES, column_position, read_table
 
 SIGNALS: tuple[str, ...] = ("t", "u", "theta", "alpha")
 """The signals of an experiment, in file order: time [s], voltage [V], hub and deflection
@@ -45,6 +43,10 @@ TIME_TOLERANCE = 1e-6
 rounding of the times stays far below it)."""
 
 ANGLE_UNITS = ("rad", "deg")
+
+PROVENANCE_KEYS = ("source", "format", "delimiter", "columns", "file_units", "time_unit",
+                   "scale", "crop", "resample")
+"""The ``metadata`` entries of an :class:`Experiment` that say how it was read."""
 
 
 
@@ -93,6 +95,13 @@ class Experiment:
     def tip(self) -> np.ndarray:
         """Tip angle θ + α [rad], shape (N,)."""
         return self.theta + self.alpha
+
+    def provenance(self) -> dict[str, Any]:
+        """What the loader did, as JSON: the entries of :data:`PROVENANCE_KEYS` in
+        ``metadata`` (source, format, delimiter, the file's column of each signal, units,
+        time unit, scales, crop, resampling), with the sample count and interval."""
+        out = {key: self.metadata[key] for key in PROVENANCE_KEYS if key in self.metadata}
+        return {**out, "samples": self.n, "dt": self.dt}
 
 
 # --- column mappings -------------------------------------------------------------------------
@@ -150,54 +159,158 @@ def _column_names(columns: Mapping[str, str] | str | None) -> dict[str, str]:
 # --- loading ---------------------------------------------------------------------------------
 
 
+TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+"""Units of a log's time column, in seconds each."""
+
+SAMPLE_INTERVAL_RANGE = (1e-5, 0.05)
+"""The sample intervals [s] a rig log may have (100 kHz … 20 Hz); anything else is almost
+always a time column read in the wrong unit, and is refused."""
+
+SCALED_SIGNALS = ("u", "theta", "alpha")
+"""The signals a per-column scale factor may multiply (the time has ``time_unit``)."""
+
+
 def load_experiment(
     path: str | os.PathLike,
     *,
     columns: Mapping[str, str] | str | None = None,
     units: str = "rad",
+    delimiter: str | None = None,
+    time_unit: str = "s",
+    scale: Mapping[str, float] | None = None,
+    start: float | None = None,
+    stop: float | None = None,
+    resample: float | None = None,
     time_tolerance: float = TIME_TOLERANCE,
 ) -> Experiment:
-    """Read a log: ``.csv`` (header row), ``.npz`` (named arrays) or ``.mat`` (variables),
-    or a folder of the Quanser flexible-link ``.mat`` files (:func:`load_quanser_flexlink`).
+    """Read a log as recorded: delimited text (``.csv``, ``.txt``, ``.tsv``, ``.dat``:
+    :func:`~sysid.tables.read_table`), ``.npz`` (named arrays), ``.mat`` (variables), or a
+    folder of the Quanser flexible-link ``.mat`` files (:func:`load_quanser_flexlink`).
 
-    ``columns`` maps our names t, u, theta, alpha to the file's column, array or variable
-    names (a mapping or ``"t=time,u=Vm,..."``; unmapped names are looked up as they are).
-    ``units`` is the angle unit in the file, ``"rad"`` or ``"deg"`` (converted to rad).
+    - ``columns`` maps our names t, u, theta, alpha to the file's columns: header names, or
+      in text files 1-based positions (``"t=1,u=7,theta=2,alpha=3"``); unmapped names are
+      looked up as they are. ``delimiter``: a key of :data:`~sysid.tables.DELIMITERS`, or
+      None to detect it.
+    - ``time_unit`` (:data:`TIME_UNITS`) converts the time column to seconds. A sample
+      interval outside :data:`SAMPLE_INTERVAL_RANGE` is refused with the unit it suggests.
+    - ``scale`` multiplies the file's u, theta or alpha values (e.g. ``{"alpha": -2.2222}``
+      for a tip deflection in m over a 0.45 m arm, of the opposite sign), before ``units``
+      (``"rad"`` or ``"deg"``, the angles' unit after scaling) converts the angles to rad.
+    - ``start``/``stop`` [s after the first sample] crop the record (:func:`crop`);
+      ``resample`` [s], a whole multiple of the sample interval, decimates it after an
+      anti-aliasing filter (:func:`resample`).
+
     Times must increase with relative step deviation from the median step at most
-    ``time_tolerance``. Raises :class:`DataError`.
+    ``time_tolerance``. ``metadata`` records the source, format, delimiter, the file's
+    column of each signal, the time unit, scales, crop and resampling. Raises
+    :class:`DataError`.
     """
     path = Path(path)
+    settings = _loader_settings(path, units=units, delimiter=delimiter, time_unit=time_unit,
+                                scale=scale, time_tolerance=time_tolerance)
     if path.is_dir() and (path / "data_vm.mat").is_file():
-        return load_quanser_flexlink(path)
-    if units not in ANGLE_UNITS:
-        raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}",
-                        argument="units")
-    if not (math.isfinite(time_tolerance) and time_tolerance >= 0):
-        raise DataError(f"{path}: time_tolerance must be a finite number >= 0, "
-                        f"got {time_tolerance!r}", argument="time_tolerance")
+        record = load_quanser_flexlink(path)
+        if scale or time_unit != "s" or units != "rad" or columns is not None:
+            raise DataError(f"{path}: a Quanser flexible-link folder is read as recorded; "
+                            "columns, units, time_unit and scale do not apply to it",
+                            argument="path")
+        return _window(record, start=start, stop=stop, resample_dt=resample)
     names = _column_names(columns)
-    readers = {".csv": _read_csv, ".npz": _read_npz, ".mat": _read_mat}
     suffix = path.suffix.lower()
-    if suffix not in readers:
-        raise DataError(f"{path}: unknown file type {path.suffix!r} (expected .csv, .npz or .mat)",
-                        argument="path")
+    if suffix not in (*TEXT_SUFFIXES, ".npz", ".mat"):
+        raise DataError(f"{path}: unknown file type {path.suffix!r} (expected "
+                        f"{', '.join(TEXT_SUFFIXES)}, .npz or .mat)", argument="path")
     if path.is_dir():
         raise DataError(f"{path}: is a folder, not a file", argument="path")
     if not path.exists():
         raise DataError(f"{path}: file not found", argument="path")
-    signals = readers[suffix](path, names)
+    metadata: dict[str, Any] = {"source": str(path), "format": suffix[1:]}
+    if suffix in TEXT_SUFFIXES:
+        table = read_table(path, names, delimiter=delimiter)
+        signals, sources, labels = table.columns, table.sources, table.labels
+        metadata["delimiter"] = table.delimiter
+    else:
+        positional = [ours for ours, theirs in names.items()
+                      if column_position(theirs) is not None]
+        if positional:
+            raise DataError(f"{path}: {positional[0]} names column {names[positional[0]]}; "
+                            "columns by position are for text files (name the array)",
+                            argument="columns")
+        signals = (read_npz if suffix == ".npz" else read_mat)(path, names)
+        kind = "array" if suffix == ".npz" else "variable"
+        sources = dict(names)
+        labels = {ours: f"{kind} {theirs!r}" for ours, theirs in names.items()}
+    _check_count(path, len(signals["t"]))
+    signals["t"] = signals["t"] * TIME_UNITS[time_unit]
+    for ours, factor in settings["scale"].items():
+        signals[ours] = signals[ours] * factor
     if units == "deg":
         signals["theta"] = np.deg2rad(signals["theta"])
         signals["alpha"] = np.deg2rad(signals["alpha"])
-    dt = _check_time(signals["t"], path, names["t"], time_tolerance)
-    metadata: dict[str, Any] = {
-        "source": str(path), "format": suffix[1:], "units": dict(SIGNAL_UNITS),
-        "file_units": units, "columns": names,
-    }
+    dt = _check_time(signals["t"], path, labels["t"], time_tolerance)
+    _check_interval(dt, path, labels["t"], time_unit)
+    metadata.update({"units": dict(SIGNAL_UNITS), "file_units": units, "columns": sources,
+                     "time_unit": time_unit, "scale": settings["scale"]})
     sidecar = read_sidecar(path)
     if sidecar is not None:
         metadata["sidecar"] = sidecar
-    return Experiment(**signals, dt=dt, metadata=metadata)
+    record = Experiment(**signals, dt=dt, metadata=metadata)
+    return _window(record, start=start, stop=stop, resample_dt=resample)
+
+
+def _loader_settings(path: Path, *, units, delimiter, time_unit, scale, time_tolerance) -> dict:
+    """Check the loader's options before the file is read; the scales as a plain dict."""
+    if units not in ANGLE_UNITS:
+        raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}",
+                        argument="units")
+    if delimiter is not None and delimiter not in DELIMITERS:
+        raise DataError(f"{path}: delimiter must be one of {', '.join(DELIMITERS)}, got "
+                        f"{delimiter!r}", argument="delimiter")
+    if time_unit not in TIME_UNITS:
+        raise DataError(f"{path}: time_unit must be one of {', '.join(TIME_UNITS)}, got "
+                        f"{time_unit!r}", argument="time_unit")
+    if not (math.isfinite(time_tolerance) and time_tolerance >= 0):
+        raise DataError(f"{path}: time_tolerance must be a finite number >= 0, "
+                        f"got {time_tolerance!r}", argument="time_tolerance")
+    factors = {}
+    for name, value in dict(scale or {}).items():
+        if name not in SCALED_SIGNALS:
+            hint = " (the time column's unit is time_unit)" if name == "t" else ""
+            raise DataError(f"{path}: scale names {name!r}; it scales "
+                            f"{', '.join(SCALED_SIGNALS)}{hint}", argument="scale")
+        try:
+            factor = float(value)
+        except (TypeError, ValueError):
+            factor = math.nan
+        if not (math.isfinite(factor) and factor != 0):
+            raise DataError(f"{path}: scale {name}={value!r} must be a finite, nonzero number",
+                            argument="scale")
+        factors[name] = factor
+    return {"scale": factors}
+
+
+def _check_interval(dt: float, path: Path, column: str, time_unit: str) -> None:
+    """Refuse a sample interval outside :data:`SAMPLE_INTERVAL_RANGE`, naming the time unit
+    that would bring it inside."""
+    low, high = SAMPLE_INTERVAL_RANGE
+    if low <= dt <= high:
+        return
+    raw = dt / TIME_UNITS[time_unit]
+    likely = [unit for unit, size in TIME_UNITS.items()
+              if unit != time_unit and low <= raw * size <= high]
+    hint = (f"; the times look like {likely[0]}: pass time_unit={likely[0]!r} (--time-unit "
+            f"{likely[0]}), giving {raw * TIME_UNITS[likely[0]]:g} s" if likely else
+            "; check the time column and its unit (time_unit, --time-unit)")
+    raise DataError(f"{path}: {column}: a sample interval of {dt:g} s (read as "
+                    f"{time_unit}) is outside {low:g} … {high:g} s{hint}", argument="time_unit")
+
+
+def _window(record: Experiment, *, start, stop, resample_dt) -> Experiment:
+    if start is not None or stop is not None:
+        record = crop(record, start, stop)
+    if resample_dt is not None:
+        record = resample(record, resample_dt)
+    return record
 
 
 def crop(record: Experiment, start: float | None = None, stop: float | None = None
@@ -224,6 +337,39 @@ def crop(record: Experiment, start: float | None = None, stop: float | None = No
                                alpha=record.alpha[keep], metadata=metadata)
 
 
+def resample(record: Experiment, dt: float) -> Experiment:
+    """``record`` decimated to the sample interval ``dt`` [s], a whole multiple q of its own:
+    every signal low-pass filtered (a zero-phase FIR of scipy's ``decimate``, cut-off at
+    the new Nyquist frequency) before every q-th sample is kept, as MATLAB's ``idresamp``
+    filters input and outputs alike. ``metadata["resample"]`` records it."""
+    import scipy.signal
+
+    where = str(record.metadata.get("source", "record"))
+    target = float(dt)
+    factor = target / record.dt if math.isfinite(target) and target > 0 else math.nan
+    q = round(factor) if math.isfinite(factor) else 0
+    if q < 1 or abs(factor - q) > 1e-6 * max(q, 1):
+        raise DataError(f"{where}: resample {dt!r} s must be a whole multiple of the sample "
+                        f"interval {record.dt:g} s", argument="resample")
+    if q == 1:
+        return record
+    if record.n // q < MIN_SAMPLES:
+        raise DataError(f"{where}: resample {target:g} s leaves {record.n // q} samples; at "
+                        f"least {MIN_SAMPLES} are needed", argument="resample")
+    keep = np.arange(0, record.n, q)
+    order = 20 * q  # scipy's default for the FIR
+    filtered = {name: scipy.signal.decimate(np.asarray(getattr(record, name)), q, n=order,
+                                            ftype="fir", zero_phase=True)[:len(keep)]
+                for name in ("u", "theta", "alpha")}
+    metadata = {key: value[keep] if isinstance(value, np.ndarray) and value.shape == (record.n,)
+                else value for key, value in record.metadata.items()}
+    metadata["resample"] = {"from_dt": record.dt, "to_dt": record.dt * q, "factor": q,
+                            "filter": f"zero-phase FIR, order {order}"}
+    t = np.asarray(record.t)[keep]
+    return Experiment(t=t, **filtered, dt=float((t[-1] - t[0]) / (len(t) - 1)),
+                      metadata=metadata)
+
+
 def sidecar_path(path: str | os.PathLike) -> Path:
     """The JSON sidecar beside a log: ``data.csv`` → ``data.csv.json``."""
     path = Path(path)
@@ -236,10 +382,6 @@ _JSON_KINDS = {dict: "object", list: "array", str: "string", bool: "boolean", in
 
 def _json_kind(value: object) -> str:
     return _JSON_KINDS.get(type(value), type(value).__name__)
-
-
-def _short(text: str, limit: int = 60) -> str:
-    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def read_sidecar(path: str | os.PathLike) -> dict[str, Any] | None:
@@ -276,191 +418,11 @@ def read_sidecar(path: str | os.PathLike) -> dict[str, Any] | None:
             except OverflowError:  # an integer past float's range
                 finite = False
             if not finite:
-                shown = _short(repr(value)) if number or isinstance(value, str) else (
+                shown = short(repr(value)) if number or isinstance(value, str) else (
                     f"a JSON {_json_kind(value)}")
                 raise DataError(f"{side}: params key {key!r} must be a finite number, got "
                                 f"{shown}", argument="sidecar")
     return content
-
-
-def _read_csv(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
-    columns = read_csv_columns(path, names)
-    _check_count(path, len(next(iter(columns.values()))))
-    return columns
-
-
-def read_csv_columns(path: str | os.PathLike, names: Mapping[str, str]) -> dict[str, np.ndarray]:
-    """The named columns of a CSV file with a header row, as float arrays (one per sample).
-
-    ``names`` maps our names to the file's column names. Every data row must have as many
-    cells as the header row (blank lines carry no sample) and every cell read must be a
-    finite number with a decimal point (not a decimal comma); a problem raises
-    :class:`DataError` naming the file, the row, its line and the column.
-    """
-    path = Path(path)
-    rows: list[tuple[int, list[str]]] = []
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as stream:
-            reader = csv.reader(stream)
-            for row in reader:
-                if any(cell.strip() for cell in row):  # blank lines carry no sample
-                    rows.append((reader.line_num, row))
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found", argument="path") from None
-    except IsADirectoryError:
-        raise DataError(f"{path}: is a folder, not a file", argument="path") from None
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a UTF-8 text (CSV) file", argument="path") from None
-    except csv.Error as err:
-        raise DataError(f"{path}: not valid CSV near line {reader.line_num} ({err})",
-                        argument="path") from None
-    except OSError as err:
-        raise DataError(f"{path}: cannot read the file ({err.strerror})", argument="path") from None
-    if not rows:
-        raise DataError(f"{path}: the file is empty (expected a header row naming the columns "
-                        f"{', '.join(names.values())}, then one row per sample)", argument="path")
-    header = [cell.strip() for cell in rows[0][1]]
-    data = rows[1:]
-    indices: dict[str, tuple[int, str]] = {}
-    for ours, theirs in names.items():
-        label = theirs if theirs == ours else f"{theirs} ({ours})"
-        if header.count(theirs) != 1:
-            problem = "appears more than once" if theirs in header else "is missing"
-            raise DataError(f"{path}: column {label!r} {problem} in the header row "
-                            f"(columns: {', '.join(repr(c) for c in header)})", argument="path")
-        indices[ours] = header.index(theirs), label
-    width = len(header)
-    out = {ours: np.empty(len(data)) for ours in names}
-    for k, (line, row) in enumerate(data):
-        if len(row) != width:
-            counts = f"the row has {len(row)} cells, the header row {width}"
-            for _, (index, label) in indices.items():
-                if len(row) <= index or not row[index].strip():
-                    raise DataError(f"{path}: row {k + 1} (line {line}), column {label!r}: no "
-                                    f"value ({counts})", argument="path")
-            hint = ""
-            if len(row) > width and _split_decimal(row):
-                hint = "; a decimal comma? write 0.5 or quote the cell"
-            raise DataError(f"{path}: row {k + 1} (line {line}): {counts} "
-                            f"({', '.join(repr(c) for c in header)}){hint}", argument="path")
-        for ours, (index, label) in indices.items():
-            at = f"{path}: row {k + 1} (line {line}), column {label!r}"
-            cell = row[index]
-            if not cell.strip():
-                raise DataError(f"{at}: no value", argument="path")
-            try:
-                value = float(cell)
-            except ValueError:
-                if _DECIMAL_COMMA.fullmatch(cell):
-                    raise DataError(f"{at}: {cell!r} uses a decimal comma; write "
-                                    f"{cell.strip().replace(',', '.')} (a point is the decimal "
-                                    "separator)", argument="path") from None
-                raise DataError(f"{at}: {cell!r} is not a number", argument="path") from None
-            if not math.isfinite(value):
-                raise DataError(f"{at}: {cell!r} is not finite", argument="path")
-            out[ours][k] = value
-    return out
-
-
-_DECIMAL_COMMA = re.compile(r"\s*[+-]?(\d+,\d*|,\d+)([eE][+-]?\d+)?\s*")
-"""A number written with a decimal comma, e.g. ``0,5`` or ``-1,25e-3``."""
-
-_INTEGER = re.compile(r"\s*[+-]?\d+\s*")
-_DIGITS = re.compile(r"\d+([eE][+-]?\d+)?\s*")
-
-
-def _split_decimal(row: list[str]) -> bool:
-    """Whether two neighbouring cells look like one number split at a decimal comma
-    (``0,5`` written unquoted: an integer cell followed by a cell of digits)."""
-    return any(_INTEGER.fullmatch(a) and _DIGITS.fullmatch(b)
-               for a, b in zip(row, row[1:], strict=False))
-
-
-def _reason(err: BaseException) -> str:
-    """One line saying why a foreign reader failed."""
-    text = " ".join(str(err).split()) or type(err).__name__
-    return _short(text, 200)
-
-
-def _read_npz(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
-    unreadable = f"{path}: not a readable .npz archive"
-    try:
-        loaded = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        raise DataError(f"{unreadable} ({_reason(err)})", argument="path") from None
-    except Exception as err:  # numpy and zipfile may raise other types on a damaged file
-        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
-                        argument="path") from None
-    if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy array under a .npz name
-        shape = getattr(loaded, "shape", None)
-        raise DataError(f"{unreadable}: it holds one .npy array (shape {shape}), not named "
-                        "arrays (write it with numpy.savez(path, t=..., u=..., theta=..., "
-                        "alpha=...))", argument="path")
-    try:
-        with loaded as archive:
-            arrays = {key: archive[key] for key in archive.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        raise DataError(f"{unreadable} ({_reason(err)})", argument="path") from None
-    except Exception as err:  # e.g. zlib.error from a damaged member
-        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
-                        argument="path") from None
-    return _named_arrays(path, arrays, names, kind="array")
-
-
-def _loadmat(path: Path, argument: str = "path") -> dict[str, Any]:
-    """``scipy.io.loadmat(path)``, any failure to read it one :class:`DataError` line."""
-    import scipy.io
-    from scipy.io.matlab import MatReadError
-
-    unreadable = f"{path}: not a readable MATLAB .mat file"
-    try:
-        return scipy.io.loadmat(path)
-    except (MatReadError, ValueError, OSError, TypeError, NotImplementedError, EOFError) as err:
-        raise DataError(f"{unreadable} ({_reason(err)})", argument=argument) from None
-    except Exception as err:  # scipy's readers raise other types on damaged files
-        raise DataError(f"{unreadable} ({type(err).__name__}: {_reason(err)})",
-                        argument=argument) from None
-
-
-def _read_mat(path: Path, names: dict[str, str]) -> dict[str, np.ndarray]:
-    variables = _loadmat(path)
-    variables = {k: v for k, v in variables.items() if not k.startswith("__")}
-    return _named_arrays(path, variables, names, kind="variable")
-
-
-def _named_arrays(path: Path, arrays: dict[str, Any], names: dict[str, str], *,
-                  kind: str) -> dict[str, np.ndarray]:
-    """Our signals from a file's named arrays: 1-D, or row or column vectors, all finite."""
-    if not arrays:
-        raise DataError(f"{path}: the file is empty (expected {kind}s "
-                        f"{', '.join(names.values())})", argument="path")
-    out: dict[str, np.ndarray] = {}
-    for ours, theirs in names.items():
-        label = theirs if theirs == ours else f"{theirs} ({ours})"
-        if theirs not in arrays:
-            raise DataError(f"{path}: {kind} {label!r} is missing "
-                            f"({kind}s: {', '.join(repr(k) for k in sorted(arrays))})",
-                            argument="path")
-        raw = np.asarray(arrays[theirs])
-        if raw.ndim > 2 or (raw.ndim == 2 and min(raw.shape) > 1):
-            raise DataError(f"{path}: {kind} {label!r} has shape {raw.shape}; expected a vector",
-                            argument="path")
-        if raw.dtype.kind not in "iuf":
-            raise DataError(f"{path}: {kind} {label!r} is not numeric (dtype {raw.dtype})",
-                            argument="path")
-        values = raw.astype(float).ravel()
-        bad = np.flatnonzero(~np.isfinite(values))
-        if bad.size:
-            raise DataError(f"{path}: row {bad[0] + 1}, {kind} {label!r}: value "
-                            f"{float(values[bad[0]])!r} is not finite", argument="path")
-        out[ours] = values
-    lengths = {ours: len(values) for ours, values in out.items()}
-    for ours, length in lengths.items():
-        if length != lengths["t"]:
-            raise DataError(f"{path}: {kind} {names[ours]!r} ({ours}) has {length} samples but "
-                            f"{kind} {names['t']!r} (t) has {lengths['t']}", argument="path")
-    _check_count(path, lengths["t"])
-    return out
 
 
 def _check_count(path: Path, count: int) -> None:
@@ -475,7 +437,7 @@ def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> flo
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         k = bad[0] + 1  # 0-based index of the offending sample
-        raise DataError(f"{path}: row {k + 1}, column {column!r}: time {float(t[k])!r} s is not "
+        raise DataError(f"{path}: row {k + 1}, {column}: time {float(t[k])!r} s is not "
                         f"after the previous row's {float(t[k - 1])!r} s (times must increase)",
                         argument="path")
     median = float(np.median(steps))
@@ -483,7 +445,7 @@ def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> flo
     worst = int(np.argmax(deviation))
     if deviation[worst] > tolerance:
         raise DataError(
-            f"{path}: column {column!r}: time is not uniformly sampled: the step from row "
+            f"{path}: {column}: time is not uniformly sampled: the step from row "
             f"{worst + 1} to row {worst + 2} is {float(steps[worst])!r} s against a median step "
             f"of {median!r} s (relative deviation {deviation[worst]:.3g} > tolerance "
             f"{tolerance:g}; resample the log, or pass a larger time_tolerance)", argument="path")
@@ -545,13 +507,13 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
         file = folder / f"{name}.mat"
         if not file.is_file():
             raise DataError(f"{file}: file not found", argument="folder")
-        variables = _loadmat(file, "folder")
+        variables = loadmat(file, "folder")
         if name not in variables:
             raise DataError(f"{file}: variable {name!r} is missing", argument="folder")
         try:
             table = np.asarray(variables[name], dtype=float)
         except (ValueError, TypeError) as err:
-            raise DataError(f"{file}: variable {name!r} is not a numeric table ({_reason(err)})",
+            raise DataError(f"{file}: variable {name!r} is not a numeric table ({reason(err)})",
                             argument="folder") from None
         if table.ndim != 2 or table.shape[1] != width:
             raise DataError(f"{file}: variable {name!r} has shape {table.shape}; expected "
@@ -568,7 +530,7 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
             raise DataError(f"{folder / (name + '.mat')}: row {bad[0, 0] + 1}, column "
                             f"{bad[0, 1] + 1}: value is not finite", argument="folder")
     _check_count(folder, t.shape[0])
-    dt = _check_time(t, folder / "data_vm.mat", "t", TIME_TOLERANCE)
+    dt = _check_time(t, folder / "data_vm.mat", "column 1 (t)", TIME_TOLERANCE)
     metadata = {
         "source": str(folder), "format": "mat", "units": dict(SIGNAL_UNITS), "file_units": "deg",
         "rig": "Quanser SRV02 + rotary flexible link (Leylaz, Ma, Sun 2020), closed loop",
@@ -576,35 +538,6 @@ def load_quanser_flexlink(folder: str | os.PathLike) -> Experiment:
     }
     return Experiment(t=t, u=tables["data_vm"][:, 1], theta=np.deg2rad(tables["data_theta"][:, 2]),
                       alpha=np.deg2rad(tables["data_alpha"][:, 1]), dt=dt, metadata=metadata)
-
-
-def synthesize(params: Params, commanded: np.ndarray, *, dt: float,
-               x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
-               quantize: int | None = None, saturate: float | None = None, seed: int = 0,
-               plant=None) -> Experiment:
-    """The log a DAQ would record when ``commanded`` (N,) [V] drives ``plant`` (default
-    ``flexjoint``; a :class:`~sysid.plants.Plant` or spec whose measured channels are θ and
-    α).
-
-    The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
-    plant sees it ``params.delay`` samples late (zeros first) and offset by ``params.u0``;
-    N(0, ``noise``²) rad noise from ``numpy.random.default_rng(seed)`` is added to θ and α
-    (θ's N draws, then α's; α as the gauge reads it), which are then rounded to the nearest
-    of ``quantize`` counts per revolution. Raises :class:`~sysid.SimulationError` if the
-    simulation fails.
-    """
-    u = np.asarray(commanded, dtype=float)
-    if saturate is not None:
-        u = np.clip(u, -saturate, saturate)
-    traj = simulate(params, u, dt=dt, x0=x0, method=method, plant=plant)
-    angles = np.stack([np.asarray(traj.theta), np.asarray(traj.alpha)])  # (2, N)
-    if noise > 0:
-        angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
-    if quantize is not None:
-        count = 2.0 * np.pi / quantize
-        angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
-    t = dt * np.arange(u.shape[0])
-    return Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)
 
 
 SHIPPED_LOGS: tuple[str, ...] = ("quanser2010_prbs.csv", "quanser2010_square.csv",

@@ -1,7 +1,8 @@
 """What to check of a fit before it starts and after it ends.
 
 Before: :func:`check_records` refuses records too short for the unknowns, and a Jacobian past
-the work ceiling. After: :func:`suspect_reasons` lists why a converged fit should not be
+the work ceiling; :func:`deflection_sign` tells whether a record's deflection has the plant's
+sign convention. After: :func:`suspect_reasons` lists why a converged fit should not be
 trusted; :func:`~sysid.fit` turns a non-empty list into ``verdict="suspect"``.
 """
 
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -69,6 +70,83 @@ def check_records(experiments: Any, init: Params, *, free: Sequence[str],
             f"the records have {total} samples for {unknowns} unknowns ({len(tuple(free))} "
             f"free parameters and the estimated states); at least {SAMPLES_PER_UNKNOWN} "
             f"samples per unknown ({SAMPLES_PER_UNKNOWN * unknowns}) are needed", argument="data")
+
+
+REVERSED_CORRELATION = -0.5
+""":func:`deflection_sign`'s correlation at or below which a deflection is called reversed."""
+
+
+class DeflectionSign(NamedTuple):
+    """:func:`deflection_sign`'s finding: the correlation of the measured α with the α the
+    hub's measured motion predicts, at the trial frequency ``frequency_hz`` where it is
+    strongest, and whether that makes the record ``reversed``."""
+
+    correlation: float
+    frequency_hz: float
+    reversed: bool
+
+
+def deflection_sign(record: Any, params: Params) -> DeflectionSign:
+    """Whether ``record``'s deflection α has the plant's sign, from the hub angle alone.
+
+    Held at the hub, the link obeys α̈ + 2ζω α̇ + ω² α ≈ −θ̈ (MODEL.md §2), so the measured
+    θ predicts α up to its scale as −s²/(s² + 2ζωs + ω²) θ, a second-order high-pass, with
+    no use of the motor model. The correlation of the measured α with that prediction is
+    taken at the trial frequencies ×0.5 … ×2 of the hub-held mode of ``params`` (ζ = 0.1)
+    and the strongest is kept: at or below :data:`REVERSED_CORRELATION` the record's α is
+    reversed (a gauge or tip sensor wired the other way: read it with a negative scale).
+    Measured on the real logs: +0.93 for the SRV02 link, +0.79 and −0.89 for the two ASEN
+    stations (whose α signs differ), +0.82 … +0.93 on the shipped synthetic logs."""
+    import scipy.signal
+
+    theta = np.asarray(record.theta, float)
+    alpha = np.asarray(record.alpha, float)
+    dt = float(record.dt)
+    stiffness = float(params.Ks) + float(params.m) * float(params.g) * float(params.h)
+    hub_held = math.sqrt(max(stiffness, 1e-12) / float(params.Jl))
+    nyquist = math.pi / dt
+    best = (0.0, hub_held / (2 * math.pi))
+    centred = alpha - alpha.mean()
+    for factor in np.geomspace(0.5, 2.0, 13):
+        omega = hub_held * float(factor)
+        if not omega < 0.5 * nyquist:
+            continue
+        b, a = scipy.signal.bilinear([-1.0, 0.0, 0.0], [1.0, 0.2 * omega, omega**2], fs=1 / dt)
+        predicted = scipy.signal.lfilter(b, a, theta - theta[0])
+        spread = float(np.std(predicted) * np.std(centred))
+        if spread <= 0:
+            continue
+        correlation = float(np.mean(centred * (predicted - predicted.mean())) / spread)
+        if abs(correlation) > abs(best[0]):
+            best = (correlation, omega / (2 * math.pi))
+    return DeflectionSign(best[0], best[1], best[0] <= REVERSED_CORRELATION)
+
+
+START_OFFSET_FRACTION = 0.1
+""":func:`start_offsets` names a channel whose estimated start differs from the first measured
+sample by more than this fraction of the channel's range over the record."""
+
+
+def start_offsets(result: FitResult, experiments: Any, *, plant: str | Plant | None = None
+                  ) -> list[str]:
+    """One line per record and measured channel where the fit's estimated initial state
+    puts the output (θ, α) more than :data:`START_OFFSET_FRACTION` of the channel's range
+    away from the first measured sample: a start the data did not support (a wrong sign or
+    scale, or a record that starts mid-motion with too little of it to pin the state)."""
+    plant = get_plant(plant)
+    rows = [plant.output_names.index(name) for name in plant.measured]
+    lines = []
+    for i, (record, x0) in enumerate(zip(_as_list(experiments), result.x0, strict=True)):
+        start = np.asarray(plant.outputs(result.params, np.asarray(x0)[None]))[0, rows]
+        for channel, value in zip(plant.measured, start, strict=True):
+            measured = np.asarray(getattr(record, channel), float)
+            span = float(np.ptp(measured))
+            offset = float(value - measured[0])
+            if span > 0 and abs(offset) > START_OFFSET_FRACTION * span:
+                lines.append(f"record {i + 1}: the estimated start of {channel} is "
+                             f"{offset:+.3g} rad from its first sample ({abs(offset) / span:.0%} "
+                             "of its range)")
+    return lines
 
 
 def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,

@@ -31,6 +31,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._checks import concrete_reals, first_bad
+from .data import Experiment
 from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING
@@ -431,3 +432,32 @@ def shard_batch(tree, *, devices=None):
         return jax.device_put(leaf, replicated)
 
     return jax.tree.map(place, tree)
+
+
+def synthesize(params: Params, commanded: np.ndarray, *, dt: float,
+               x0: np.ndarray | None = None, method: str = "ode", noise: float = 0.0,
+               quantize: int | None = None, saturate: float | None = None, seed: int = 0,
+               plant=None) -> Experiment:
+    """The log a DAQ would record when ``commanded`` (N,) [V] drives ``plant`` (default
+    ``flexjoint``; a :class:`~sysid.plants.Plant` or spec whose measured channels are θ and
+    α).
+
+    The voltage is clipped to ±``saturate`` V (the clipped voltage is logged as ``u``); the
+    plant sees it ``params.delay`` samples late (zeros first) and offset by ``params.u0``;
+    N(0, ``noise``²) rad noise from ``numpy.random.default_rng(seed)`` is added to θ and α
+    (θ's N draws, then α's; α as the gauge reads it), which are then rounded to the nearest
+    of ``quantize`` counts per revolution. Raises :class:`~sysid.SimulationError` if the
+    simulation fails.
+    """
+    u = np.asarray(commanded, dtype=float)
+    if saturate is not None:
+        u = np.clip(u, -saturate, saturate)
+    traj = simulate(params, u, dt=dt, x0=x0, method=method, plant=plant)
+    angles = np.stack([np.asarray(traj.theta), np.asarray(traj.alpha)])  # (2, N)
+    if noise > 0:
+        angles += np.random.default_rng(seed).normal(0.0, noise, angles.shape)
+    if quantize is not None:
+        count = 2.0 * np.pi / quantize
+        angles = np.round(angles / count) * count + 0.0  # + 0.0: no "-0.0" in the log
+    t = dt * np.arange(u.shape[0])
+    return Experiment(t=t, u=u, theta=angles[0], alpha=angles[1], dt=dt)

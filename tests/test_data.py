@@ -21,8 +21,8 @@ from sysid.data import (
     parse_columns,
     save_experiment,
     sidecar_path,
-    synthesize,
 )
+from sysid.simulate import synthesize
 
 DATA = Path(__file__).parents[1] / "data"
 REAL = Path(__file__).parents[2] / "shared" / "data" / "real"
@@ -209,7 +209,7 @@ def test_non_uniform_message_says_by_how_much(tmp_path):
 def test_mapped_column_is_named_both_ways(tmp_path):
     path = tmp_path / "m.csv"
     path.write_text(csv_with(3, "0.03,1,x,0", header="time,Vm,hub,defl\n"))
-    with pytest.raises(DataError, match=r"row 4 \(line 5\), column 'hub \(theta\)': 'x'"):
+    with pytest.raises(DataError, match=r"row 4 \(line 5\), column 'hub' \(theta\): 'x'"):
         load_experiment(path, columns="t=time,u=Vm,theta=hub,alpha=defl")
 
 
@@ -243,8 +243,8 @@ def test_array_file_errors(tmp_path):
 def test_file_level_errors(tmp_path):
     with pytest.raises(DataError, match="none.csv: file not found"):
         load_experiment(tmp_path / "none.csv")
-    with pytest.raises(DataError, match=r"unknown file type '\.txt'"):
-        load_experiment(tmp_path / "log.txt")
+    with pytest.raises(DataError, match=r"unknown file type '\.xlsx'"):
+        load_experiment(tmp_path / "log.xlsx")
     path = tmp_path / "ok.csv"
     path.write_text(csv_with())
     with pytest.raises(DataError, match="units must be one of rad, deg, got 'grad'"):

@@ -396,3 +396,28 @@ def test_a_signal_during_simulate_writes_nothing(tmp_path):
     assert err.startswith(("sysid: error: ", "sysid simulate: error: ")), err
     assert err.rstrip().endswith("interrupted; nothing was written"), err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_signal_raised_inside_a_gc_callback_is_dropped_silently_and_raised_again(
+        capsys, monkeypatch):
+    # JAX's garbage-collection callback cannot propagate the KeyboardInterrupt that the SIGINT
+    # handler raises inside it; Python would print it as "Exception ignored in ...".
+    from sysid.cli._common import Run
+
+    class RaisesWhenCollected:
+        def __init__(self, error):
+            self.error = error
+
+        def __del__(self):
+            raise self.error
+
+    run = Run()
+    with pytest.raises(KeyboardInterrupt):
+        run.on_signal(signal.SIGINT, None)
+    monkeypatch.setattr(sys, "unraisablehook", run.unraisable)
+    RaisesWhenCollected(KeyboardInterrupt())  # collected at once
+    assert capsys.readouterr().err == ""
+    with pytest.raises(KeyboardInterrupt):
+        run.check_signals()
+    RaisesWhenCollected(ValueError("not ours"))
+    assert "not ours" in capsys.readouterr().err

@@ -96,6 +96,8 @@ def _run(args) -> int:
             previous[signum] = signal.signal(signum, run.on_signal)
     except ValueError:  # not the main thread: leave the signals alone
         previous = {}
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = run.unraisable
     try:
         with np.errstate(all="ignore"):  # non-finite results are checked and reported
             status = args.handler(args)
@@ -112,6 +114,7 @@ def _run(args) -> int:
         report(args.prog, run.interrupted_message())
         return INTERRUPTED[signum]
     finally:
+        sys.unraisablehook = previous_hook
         run.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)

@@ -20,6 +20,7 @@ from .. import data, limits, outputs, signals
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
+from ..tables import read_table
 
 
 class CommandError(SysidError):
@@ -62,6 +63,16 @@ class Run:
         if signum == signal.SIGINT:
             raise KeyboardInterrupt
         raise Terminated
+
+    def unraisable(self, unraisable) -> None:
+        """``sys.unraisablehook`` while the command runs: the exception :meth:`on_signal`
+        raised inside a callback that cannot propagate it (JAX's garbage collection callback)
+        is dropped silently, as :meth:`check_signals` raises it again; anything else goes to
+        Python's default hook."""
+        if self.signalled is not None and isinstance(unraisable.exc_value,
+                                                     KeyboardInterrupt | Terminated):
+            return
+        sys.__unraisablehook__(unraisable)
 
     def check_signals(self) -> None:
         """Raise now if a signal arrived whose exception something swallowed (JAX's garbage
@@ -294,20 +305,62 @@ def initial_state(text: str | None, plant: sysid.Plant = sysid.FLEXJOINT) -> np.
 _WINDOW = re.compile(r"^(.*)@([^@:/]*):([^@:/]*)$")
 
 
+def add_log_arguments(command: argparse.ArgumentParser) -> None:
+    """How the command reads its logs: columns, delimiter, units, scales, crop, resampling
+    (:func:`sysid.load_experiment`'s options, the same for every log)."""
+    command.add_argument("--columns", metavar="t=COL,u=COL,theta=COL,alpha=COL",
+                         help="the logs' columns by header name or 1-based position when they "
+                         "differ from t,u,theta,alpha, e.g. t=1,u=7,theta=2,alpha=3")
+    command.add_argument("--delimiter", choices=tuple(data.DELIMITERS), default=None,
+                         help="cell separator of text logs (default: detected)")
+    command.add_argument("--time-unit", choices=tuple(data.TIME_UNITS), default="s",
+                         help="unit of the time column (default s)")
+    command.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
+                         help="angle unit in the logs after --scale (default rad)")
+    command.add_argument("--scale", action="append", default=[],
+                         metavar="NAME=FACTOR[,NAME=FACTOR]",
+                         help="multiply the file's u, theta or alpha values (negative flips the "
+                         "sign), e.g. alpha=-2.2222 for a tip deflection in m over a 0.45 m arm")
+    command.add_argument("--start", type=float, metavar="S",
+                         help="crop: drop the samples before S seconds after each log's first "
+                         "(a log's own PATH@START:STOP replaces --start/--stop)")
+    command.add_argument("--stop", type=float, metavar="S",
+                         help="crop: drop the samples from S seconds after each log's first")
+    command.add_argument("--resample", type=float, metavar="DT",
+                         help="decimate to DT seconds (a whole multiple of the sample interval) "
+                         "after an anti-aliasing filter")
+
+
+def _scales(items: list[str]) -> dict[str, float]:
+    scales: dict[str, float] = {}
+    for item in (part for text in items for part in text.split(",") if part.strip()):
+        name, sep, value = (piece.strip() for piece in item.partition("="))
+        if not sep or not name:
+            raise CommandError(f"--scale {item!r}: expected NAME=FACTOR")
+        if name in scales:
+            raise CommandError(f"--scale: {name!r} is scaled twice")
+        try:
+            scales[name] = float(value)
+        except ValueError:
+            raise CommandError(f"--scale {item!r}: {value!r} is not a number") from None
+    return scales
+
+
 def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
     """The logs named by ``texts``, each ``PATH`` or ``PATH@START:STOP`` (a crop in seconds
-    after the log's first sample; either side may be empty), read with ``--columns`` and
-    ``--units``."""
+    after the log's first sample; either side may be empty; it replaces ``--start`` and
+    ``--stop``), read with the options of :func:`add_log_arguments`."""
     try:
         columns = data.parse_columns(args.columns) if args.columns else None
     except data.DataError as err:
         raise CommandError(str(err)) from None
+    scales = _scales(args.scale)
     records = []
     for text in texts:
         match = _WINDOW.match(text)
         path, window = (match.group(1), match.groups()[1:]) if match and not Path(
             text).exists() else (text, None)
-        bounds = None
+        bounds = [args.start, args.stop]
         if window is not None:
             try:
                 bounds = [float(v) if v else None for v in window]
@@ -315,13 +368,30 @@ def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
                 raise CommandError(f"{flag} {text}: the crop START:STOP must be numbers of "
                                    "seconds") from None
         try:
-            record = data.load_experiment(path, columns=columns, units=args.units)
-            if bounds is not None:
-                record = data.crop(record, *bounds)
+            record = data.load_experiment(
+                path, columns=columns, units=args.units, delimiter=args.delimiter,
+                time_unit=args.time_unit, scale=scales, start=bounds[0], stop=bounds[1],
+                resample=args.resample)
         except data.DataError as err:
             raise CommandError(str(err)) from None
         records.append(record)
     return records
+
+
+def warn_reversed_deflections(records: list, texts: list[str], params) -> None:
+    """Print a warning for each log whose α looks reversed against the plant's sign
+    convention (:func:`sysid.fit_checks.deflection_sign`), with the ``--scale`` that fixes
+    it."""
+    from ..fit_checks import deflection_sign
+
+    for record, text in zip(records, texts, strict=True):
+        sign = deflection_sign(record, params)
+        if sign.reversed:
+            factor = -float(record.metadata.get("scale", {}).get("alpha", 1.0))
+            print(f"warning: {text}: alpha looks reversed against the plant's convention (it "
+                  f"correlates {sign.correlation:+.2f} with the deflection the hub's motion "
+                  f"predicts near {sign.frequency_hz:.2g} Hz); if the sensor reads the other "
+                  f"way, pass --scale alpha={factor:g}", flush=True)
 
 
 def add_plant_argument(command: argparse.ArgumentParser) -> None:
@@ -394,7 +464,7 @@ def read_voltage_csv(name: str, n: int) -> np.ndarray:
     if not name:
         raise CommandError(f"{where}: no file name after 'file:' (expected file:PATH.csv)")
     try:
-        u = data.read_csv_columns(name, {"u": "u"})["u"]
+        u = read_table(name, {"u": "u"}).columns["u"]
     except data.DataError as err:
         raise CommandError(f"--input: {err}") from None
     if len(u) != n:

@@ -17,6 +17,7 @@ from .. import data, fit_checks
 from ..simulate import METHODS
 from ._common import (
     CommandError,
+    add_log_arguments,
     add_output_options,
     add_plant_argument,
     commit_folder,
@@ -24,6 +25,7 @@ from ._common import (
     parameters,
     plan_folder,
     read_logs,
+    warn_reversed_deflections,
 )
 
 SUSPECT_STATUS = 3
@@ -50,10 +52,7 @@ def register(commands) -> None:
     add_plant_argument(fit)
     fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
                      help="comma-separated free parameters (default %(default)s)")
-    fit.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
-                     help="column names in the logs when they differ from t,u,theta,alpha")
-    fit.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
-                     help="angle unit in the logs (default rad)")
+    add_log_arguments(fit)
     fit.add_argument("--method", choices=METHODS, default="zoh",
                      help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
     fit.add_argument("--bounds", metavar="NAME=LO:HI[,NAME=LO:HI]",
@@ -102,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
                                  plant=plant, max_samples=max_samples(args))
     except sysid.SysidError as err:
         raise CommandError(str(err)) from None
+    warn_reversed_deflections([*records, *checks], [*args.data, *args.validate], params)
     print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
           f"({args.method}) ...", flush=True)
     try:
@@ -122,7 +122,10 @@ def run(args: argparse.Namespace) -> int:
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
     _print_fit_summary(result, validation)
-    _write_fit(target, result, records, validation, args, title=label, plant=plant)
+    for line in fit_checks.start_offsets(result, records, plant=plant):
+        print(f"warning: {line}")
+    _write_fit(target, result, records, checks, comparison, validation, args, title=label,
+               plant=plant)
     print(f"wrote {args.out}/result.json, params.json and fit.png")
     if result.verdict != "ok":
         print(f"verdict: SUSPECT ({'; '.join(result.suspect_reasons)}); exit status "
@@ -215,14 +218,19 @@ def _print_fit_summary(result, validation) -> None:
               f"{', '.join(combo)} (no interval is given for them)")
 
 
-def _write_fit(target, result, records, validation, args, *, title: str, plant) -> None:
+def _write_fit(target, result, records, checks, comparison, validation, args, *, title: str,
+               plant) -> None:
     """Write the three files into a fresh folder beside ``--out``, then swap it in."""
     from ..plots import plot_fit
 
     document = {
         **result.to_dict(),
         "validation_fit_percent": validation,
+        "validation_fit_percent_per_log": (None if comparison is None
+                                           else list(comparison.fit_percent)),
         "data": [str(p) for p in args.data], "validate": [str(p) for p in args.validate],
+        "logs": [r.provenance() for r in records],
+        "validation_logs": [r.provenance() for r in checks],
         "method": args.method, "min_fit_percent": args.min_fit,
         "sysid_version": sysid.__version__,
     }

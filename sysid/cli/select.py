@@ -13,16 +13,17 @@ import numpy as np
 
 import sysid
 
-from .. import data
 from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate
 from ._common import (
     CommandError,
+    add_log_arguments,
     add_output_options,
     commit_folder,
     max_samples,
     parameters,
     plan_folder,
     read_logs,
+    warn_reversed_deflections,
 )
 
 
@@ -59,10 +60,7 @@ def register(commands) -> None:
     sel.add_argument("--no-cross-check", action="store_true",
                      help="skip refitting each candidate on the validation logs (the check "
                      "that each mode's frequency is reproducible)")
-    sel.add_argument("--columns", metavar="t=NAME,u=NAME,theta=NAME,alpha=NAME",
-                     help="column names in the logs when they differ from t,u,theta,alpha")
-    sel.add_argument("--units", choices=data.ANGLE_UNITS, default="rad",
-                     help="angle unit in the logs (default rad)")
+    add_log_arguments(sel)
     sel.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_output_options(sel, folder=True)
 
@@ -94,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
                                            plant=plant, max_samples=limit)
         except sysid.SysidError as err:
             raise CommandError(f"--candidates: {err}") from None
+    warn_reversed_deflections([*records, *checks], [*args.data, *args.validate], params)
     print(f"selecting among {len(candidates)} candidate(s) on {len(records)} estimation and "
           f"{len(checks)} validation log(s) ...", flush=True)
     try:
@@ -106,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     except sysid.FitError as err:
         raise CommandError(f"fit failed: {err}", status=1) from None
     print(selection_table(selection))
-    _write(target, selection, checks, args, title=label)
+    _write(target, selection, records, checks, args, title=label)
     print(f"wrote {args.out}/select.json, select.png and params.json")
     return 0
 
@@ -145,10 +144,12 @@ def _show_progress(report: sysid.Progress) -> None:
               f"{report.loss:.6g}", file=sys.stderr, flush=True)
 
 
-def _write(target, selection, checks, args, *, title: str) -> None:
+def _write(target, selection, records, checks, args, *, title: str) -> None:
     from ..plots import plot_candidates
 
     document = {**selection.to_dict(), "data": list(args.data), "validate": list(args.validate),
+                "logs": [r.provenance() for r in records],
+                "validation_logs": [r.provenance() for r in checks],
                 "init": title, "sysid_version": sysid.__version__}
     best = selection.best
 

@@ -144,7 +144,7 @@ def run_synth(args: argparse.Namespace) -> int:
     commanded = voltage(args.input, n, dt, args=args)
 
     try:
-        log = data.synthesize(params, commanded, dt=dt, x0=x0, method=args.method,
+        log = sysid.synthesize(params, commanded, dt=dt, x0=x0, method=args.method,
                               noise=args.noise, quantize=args.quantize,
                               saturate=args.saturate, seed=args.seed, plant=plant)
     except sysid.SimulationError as err:
