@@ -175,12 +175,16 @@ class _Problem(NamedTuple):
     method: str
     coulomb_smoothing: float
     plant: Plant
+    ties: tuple[tuple[str, str], ...] = ()  # (follower, leader): follower = leader
 
 
 def _unpack(z, init, units, data, problem: _Problem):
     params = init.replace(**{name: jnp.exp(z[i]) if log else units[i] * z[i]
                              for i, (name, log) in enumerate(zip(problem.free, problem.log,
                                                                  strict=True))})
+    if problem.ties:
+        params = params.replace(**{follower: getattr(params, leader)
+                                   for follower, leader in problem.ties})
     size = problem.plant.n_states
     starts = []
     for (_, _, _, _, rest, _), (at, count) in zip(data, problem.layout, strict=True):

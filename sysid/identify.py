@@ -64,6 +64,7 @@ def fit(
     *,
     free: Sequence[str] = DEFAULT_FREE,
     bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
+    ties: Mapping[str, str] | None = None,
     method: str = "zoh",
     estimate_x0: bool = True,
     segment_duration: float | None = None,
@@ -92,7 +93,9 @@ def fit(
       parameter the plant reads except ``delay`` (a whole number: compare fits instead);
       each moves on its :data:`~sysid.params.PARAM_SCALES` scale (log, or linear for
       damping, friction, the bias u0 and the gauge weights c_i). ``bounds`` maps free names
-      to ``(lower, upper)`` in SI units (None for no bound).
+      to ``(lower, upper)`` in SI units (None for no bound). ``ties`` maps a parameter to
+      the free one it must equal (``{"Kt": "Km"}``: one unknown for both; the tied one is
+      not free and follows it, also in the result).
     - ``estimate_x0`` (default) adds each record's initial state (the plant's n states) to
       the unknowns; with ``False`` the record starts at rest at its first measured values,
       whose noise then biases the fit.
@@ -144,6 +147,8 @@ def fit(
         raise ValueError(f"segment_duration must be positive, got {segment_duration}")
     if not continuity_weight >= 0:
         raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
+    ties = _check_ties(ties, free, plant)
+    init = init.replace(**{follower: getattr(init, leader) for follower, leader in ties})
     check_records(records, init, free=free, segment_duration=segment_duration,
                   estimate_x0=estimate_x0, max_samples=max_samples, plant=plant)
     origin = init
@@ -153,7 +158,7 @@ def fit(
             records, init, free, groups, tuple(mode_search), plant=plant, bounds=bounds,
             estimate_x0=estimate_x0, segment_duration=segment_duration,
             continuity_weight=continuity_weight, coulomb_smoothing=coulomb_smoothing,
-            max_iterations=max_iterations, tolerance=tolerance, progress=progress)
+            max_iterations=max_iterations, tolerance=tolerance, progress=progress, ties=ties)
         warm_start_steps = 0  # the search's LM fits are the warm start
     coordinates = _coordinates(free, init, bounds)
     if not free and not estimate_x0:
@@ -161,7 +166,7 @@ def fit(
     segs = [_segment(r, segment_duration, plant, init) for r in records]
     objective, z = _objective(init, segs, coordinates, free=free, plant=plant, method=method,
                               estimate_x0=estimate_x0, continuity_weight=continuity_weight,
-                              coulomb_smoothing=coulomb_smoothing)
+                              coulomb_smoothing=coulomb_smoothing, ties=ties)
     current, r = objective.cost(z)
     if r is None:
         raise FitError("the starting parameters cannot be simulated (non-finite states)")
@@ -189,8 +194,28 @@ def fit(
     return result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)
 
 
+def _check_ties(ties: Mapping[str, str] | None, free: tuple[str, ...], plant: Plant
+                ) -> tuple[tuple[str, str], ...]:
+    """``ties`` as sorted (follower, leader) pairs, each leader free and each follower a
+    parameter of the plant that is neither free nor itself a leader; else ValueError."""
+    pairs = tuple(sorted(dict(ties or {}).items()))
+    leaders = {leader for _, leader in pairs}
+    for follower, leader in pairs:
+        where = f"ties: {follower}={leader}"
+        for name in (follower, leader):
+            if name not in plant.param_names:
+                raise ValueError(f"{where}: plant {plant.spec} has no parameter {name!r}")
+        if leader not in free:
+            raise ValueError(f"{where}: {leader!r} is not free (a tie follows a free "
+                             "parameter; to fix both, set them)")
+        if follower in free or follower in leaders:
+            raise ValueError(f"{where}: {follower!r} is free or leads another tie; it can "
+                             "only follow")
+    return pairs
+
+
 def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
-               continuity_weight, coulomb_smoothing) -> tuple[_Objective, jnp.ndarray]:
+               continuity_weight, coulomb_smoothing, ties=()) -> tuple[_Objective, jnp.ndarray]:
     """The compiled residuals of the fit and its starting unknowns z: the free parameters'
     coordinates, then per record the states that start its segments (the first one only
     when ``estimate_x0``)."""
@@ -205,7 +230,7 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
         free=free, log=tuple(c.log for c in coordinates), layout=tuple(layout),
         shapes=tuple((seg.u.shape[0], seg.y.shape[2], seg.samples) for seg in segs),
         first_fixed=first_fixed, method=method, coulomb_smoothing=float(coulomb_smoothing),
-        plant=plant)
+        plant=plant, ties=tuple(ties))
     objective = _Objective(
         init=init, units=jnp.asarray([c.unit for c in coordinates], dtype=float),
         data=tuple((seg.u, seg.y, seg.scale, seg.state_scale, jnp.asarray(seg.rest),
@@ -311,7 +336,7 @@ def _search_mode_frequencies(records, init: Params, free: tuple[str, ...], group
                              scales: tuple[float, ...], *, plant: Plant, bounds,
                              estimate_x0: bool, segment_duration, continuity_weight: float,
                              coulomb_smoothing: float, max_iterations: int, tolerance: float,
-                             progress) -> Params:
+                             progress, ties=()) -> Params:
     """A start for the full fit: first the parameters outside the higher modes' ``groups``
     (the higher modes held at their start), then, mode by mode, that mode's stiffness
     (``group[0]``) scaled by ``scale²`` for every scale with all ``free`` parameters
@@ -332,7 +357,7 @@ def _search_mode_frequencies(records, init: Params, free: tuple[str, ...], group
         objective, z = _objective(start, segs, coordinates, free=names, plant=plant,
                                   method="zoh", estimate_x0=estimate_x0,
                                   continuity_weight=continuity_weight,
-                                  coulomb_smoothing=coulomb_smoothing)
+                                  coulomb_smoothing=coulomb_smoothing, ties=ties)
         current, r = objective.cost(z)
         if r is None:
             return math.inf, start
@@ -344,7 +369,8 @@ def _search_mode_frequencies(records, init: Params, free: tuple[str, ...], group
         try:
             fitted = objective.unpack(z)[0]
             # plain floats, like the start, so every short fit hits one compiled objective
-            params = start.replace(**{n: float(getattr(fitted, n)) for n in names})
+            params = start.replace(**{n: float(getattr(fitted, n))
+                                      for n in (*names, *(f for f, _ in ties))})
             plant.check_params(params, source="mode search")
         except ParamsError:
             return math.inf, start

@@ -438,10 +438,14 @@ def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Para
     return read_params(name_or_path, ranges=ranges)[0]
 
 
-def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True
-                ) -> tuple[Params, str | None]:
+def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
+                _chain: tuple[str, ...] = ()) -> tuple[Params, str | None]:
     """:func:`load_params`, and the plant spec the file records (its ``"plant"`` entry;
-    None for a named set or a file without one)."""
+    None for a named set or a file without one).
+
+    A file may name a ``"base"``: a named set, or another parameter file (relative to this
+    one's folder), whose values it starts from; its own keys override them, and it inherits
+    the base's plant unless it names one (``{"base": "quanser2010", "Ks": 1.1}``)."""
     key = os.fspath(name_or_path)
     if key in NAMED_SETS:
         return NAMED_SETS[key], None
@@ -472,6 +476,24 @@ def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True
     if plant is not None and not isinstance(plant, str):
         raise ParamsError(f"{key}: \"plant\" must be a plant spec string such as "
                           f"\"flexlink:2\", got {plant!r}", argument="plant")
+    if "base" in values:
+        base_key = values.pop("base")
+        if not isinstance(base_key, str) or not base_key:
+            raise ParamsError(f"{key}: \"base\" must name a parameter set ("
+                              f"{', '.join(NAMED_SETS)}) or a parameter file, got {base_key!r}",
+                              argument="base")
+        if base_key not in NAMED_SETS:
+            base_key = os.fspath(path.parent / base_key)
+        chain = (*_chain, os.path.realpath(key))
+        if base_key not in NAMED_SETS and os.path.realpath(base_key) in chain:
+            raise ParamsError(f"{key}: \"base\" {base_key!r} leads back to {key} (a cycle)",
+                              argument="base")
+        try:
+            base, base_plant = read_params(base_key, ranges=False, _chain=chain)
+        except ParamsError as err:
+            raise ParamsError(f"{key}: base: {err}", argument="base") from None
+        values = {**{k: v for k, v in base.to_dict().items() if v is not None}, **values}
+        plant = base_plant if plant is None else plant
     return from_dict(values, source=key, ranges=ranges), plant
 
 

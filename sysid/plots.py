@@ -8,11 +8,18 @@ object, at ``dpi`` dots per inch.
 from __future__ import annotations
 
 import os
+import textwrap
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from .simulate import Trajectory
+
+
+def _title(fig: Figure, text: str, **options) -> None:
+    """A figure title wrapped to the figure's width (10 characters per inch)."""
+    width = max(30, int(fig.get_figwidth() * 10))
+    fig.suptitle(textwrap.fill(text, width), **options)
 
 
 def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | None = None,
@@ -48,18 +55,20 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
     for ax in (ax_u, ax_theta, ax_alpha):
         ax.grid(True, alpha=0.3)
     if title is not None:
-        fig.suptitle(title)
+        _title(fig, title)
     fig.savefig(path, format="png", dpi=dpi)
 
 
 def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None,
-             dpi: int = 100) -> None:
+             dpi: int = 100, label: str = "fitted", held_out: int = 0) -> None:
     """Write a PNG laying fitted responses over measured ones, with residuals.
 
     ``records`` have ``t``, ``theta``, ``alpha`` (N,) [s, rad]; ``predictions`` are the
     matching simulated (N, ≥ 2) arrays whose first two columns are θ and α as measured (the
-    states of ``flexjoint``, or a plant's measured outputs). One column per record: θ
-    measured and fitted [deg], α measured and fitted [deg], and both residuals [deg].
+    states of ``flexjoint``, or a plant's measured outputs), drawn as ``label``. One column
+    per record: θ measured and modelled [deg], α measured and modelled [deg], and both
+    residuals [deg]. The last ``held_out`` records are titled as validation records. The
+    title wraps to the figure's width.
     """
     fig = Figure(figsize=(5.0 * len(records) + 1.0, 7.0), layout="constrained")
     axes = np.atleast_2d(fig.subplots(3, len(records), sharex="col", squeeze=False))
@@ -69,22 +78,24 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
         theta, alpha = np.degrees(np.asarray(record.theta)), np.degrees(np.asarray(record.alpha))
         ax_theta, ax_alpha, ax_res = axes[:, k]
         ax_theta.plot(t, theta, color="0.6", label="measured")
-        ax_theta.plot(t, np.degrees(x[:, 0]), "--", label="fitted")
+        ax_theta.plot(t, np.degrees(x[:, 0]), "--", label=label)
         ax_theta.set_ylabel("hub θ [deg]")
         ax_theta.legend(loc="best")
         ax_alpha.plot(t, alpha, color="0.6", label="measured")
-        ax_alpha.plot(t, np.degrees(x[:, 1]), "--", color="tab:red", label="fitted")
+        ax_alpha.plot(t, np.degrees(x[:, 1]), "--", color="tab:red", label=label)
         ax_alpha.set_ylabel("deflection α [deg]")
         ax_res.plot(t, theta - np.degrees(x[:, 0]), label="θ residual")
         ax_res.plot(t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
         ax_res.set_ylabel("residual [deg]")
         ax_res.set_xlabel("time t [s]")
         ax_res.legend(loc="best")
-        ax_theta.set_title(os.path.basename(str(record.metadata.get("source", f"record {k}"))))
+        name = os.path.basename(str(record.metadata.get("source", f"record {k}")))
+        validation = k >= len(records) - held_out
+        ax_theta.set_title(f"validation: {name}" if validation else name)
         for ax in (ax_theta, ax_alpha, ax_res):
             ax.grid(True, alpha=0.3)
     if title is not None:
-        fig.suptitle(title)
+        _title(fig, title)
     fig.savefig(path, format="png", dpi=dpi)
 
 
@@ -119,7 +130,7 @@ def plot_candidates(records, predictions, path: str | os.PathLike, *, title: str
         for ax in (ax_theta, ax_alpha, ax_res):
             ax.grid(True, alpha=0.3)
     if title is not None:
-        fig.suptitle(title, fontsize="medium")
+        _title(fig, title, fontsize="medium")
     fig.savefig(path, format="png", dpi=dpi)
 
 
@@ -171,7 +182,7 @@ def plot_bode(models, path: str | os.PathLike, *, measured=None, coherence_floor
             ax.grid(True, which="both", alpha=0.3)
     axes[0, 0].legend(loc="best", fontsize="small")
     if title is not None:
-        fig.suptitle(title)
+        _title(fig, title)
     fig.savefig(path, format="png", dpi=dpi)
 
 
@@ -228,7 +239,7 @@ def plot_step(response, path: str | os.PathLike, *, title: str | None = None,
     for ax in (ax_angle, ax_alpha):
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize="small")
-    fig.suptitle(title or f"{response.volts:g} V step ({response.method})")
+    _title(fig, title or f"{response.volts:g} V step ({response.method})")
     fig.savefig(path, format="png", dpi=dpi)
 
 
@@ -266,7 +277,7 @@ def plot_closed_loop(loops, path: str | os.PathLike, *, title: str | None = None
         ax.grid(True, alpha=0.3)
     ax_tip.legend(loc="lower right", fontsize="small")
     if title is not None:
-        fig.suptitle(title)
+        _title(fig, title)
     fig.savefig(path, format="png", dpi=dpi)
 
 
@@ -304,5 +315,5 @@ def plot_shaper(shapers, wn: float, zeta: float, path: str | os.PathLike, *,
     ax_v.legend(loc="upper right", fontsize="small")
     for ax in (ax_imp, ax_v):
         ax.grid(True, alpha=0.3)
-    fig.suptitle(title or f"shapers for ωn = {wn:.4g} rad/s, ζ = {zeta:.4g}")
+    _title(fig, title or f"shapers for ωn = {wn:.4g} rad/s, ζ = {zeta:.4g}")
     fig.savefig(path, format="png", dpi=dpi)

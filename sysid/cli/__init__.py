@@ -30,7 +30,7 @@ import numpy as np
 
 import sysid
 
-from . import analyze, demo, fit, select, shape, simulate, tune
+from . import analyze, compare, demo, fit, params, select, shape, simulate, tune
 from ._common import (
     CommandError,
     Parser,
@@ -42,7 +42,7 @@ from ._common import (
 )
 from .simulate import csv_columns as csv_columns
 
-_COMMANDS = (simulate, fit, select, analyze, shape, demo, tune)
+_COMMANDS = (simulate, fit, select, compare, params, analyze, shape, demo, tune)
 
 INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status after each signal (128 + its number, as shells report it)."""

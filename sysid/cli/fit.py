@@ -53,6 +53,9 @@ def register(commands) -> None:
     fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
                      help="comma-separated free parameters (default %(default)s)")
     add_log_arguments(fit)
+    fit.add_argument("--tie", action="append", default=[], metavar="NAME=FREE[,NAME=FREE]",
+                     help="make a parameter equal a free one throughout the fit, e.g. Kt=Km "
+                     "(one unknown for both)")
     fit.add_argument("--method", choices=METHODS, default="zoh",
                      help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
     fit.add_argument("--bounds", metavar="NAME=LO:HI[,NAME=LO:HI]",
@@ -91,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     inputs += [str(data.sidecar_path(p)) for p in sources]
     target = plan_folder(args.out, "--out", force=args.force, command="fit", inputs=inputs)
     bounds = _bounds(args.bounds, free) if args.bounds else None
+    ties = _ties(args.tie)
     if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
         raise CommandError(f"--segment must be a positive number of seconds, got {args.segment:g}")
     if not (math.isfinite(args.continuity) and args.continuity >= 0):
@@ -105,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
           f"({args.method}) ...", flush=True)
     try:
-        result = sysid.fit(records, params, free=free, bounds=bounds, method=args.method,
+        result = sysid.fit(records, params, free=free, bounds=bounds, ties=ties,
+                           method=args.method,
                            segment_duration=args.segment, continuity_weight=args.continuity,
                            min_fit_percent=args.min_fit, plant=plant,
                            progress=_show_progress)
@@ -122,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
     _print_fit_summary(result, validation)
+    if comparison is not None and len(checks) > 1:
+        for text, scores in zip(args.validate, comparison.fit_percent, strict=True):
+            print(f"  validation {text}: " + ", ".join(
+                f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items()))
     for line in fit_checks.start_offsets(result, records, plant=plant):
         print(f"warning: {line}")
     _write_fit(target, result, records, checks, comparison, validation, args, title=label,
@@ -166,6 +175,18 @@ def _bounds(text: str, free: tuple[str, ...]) -> dict[str, tuple[float | None, f
             limits.append(number)
         bounds[name] = (limits[0], limits[1])
     return bounds
+
+
+def _ties(items: list[str]) -> dict[str, str]:
+    ties: dict[str, str] = {}
+    for item in (part for text in items for part in text.split(",") if part.strip()):
+        follower, sep, leader = (piece.strip() for piece in item.partition("="))
+        if not sep or not follower or not leader:
+            raise CommandError(f"--tie {item!r}: expected NAME=FREE, e.g. Kt=Km")
+        if follower in ties:
+            raise CommandError(f"--tie: {follower!r} is tied twice")
+        ties[follower] = leader
+    return ties
 
 
 def _sidecar_truth(records) -> dict[str, float] | None:
@@ -232,13 +253,16 @@ def _write_fit(target, result, records, checks, comparison, validation, args, *,
         "logs": [r.provenance() for r in records],
         "validation_logs": [r.provenance() for r in checks],
         "method": args.method, "min_fit_percent": args.min_fit,
+        "ties": _ties(args.tie),
         "sysid_version": sysid.__version__,
     }
 
     def fill(folder: Path) -> None:
         (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
         sysid.save_params(result.params, folder / "params.json", plant=result.plant)
-        predicted = [np.asarray(plant.outputs(result.params, x)) for x in result.states]
-        plot_fit(records, predicted, folder / "fit.png", title=f"fit from {title}")
+        states = [*result.states, *([] if comparison is None else comparison.states)]
+        predicted = [np.asarray(plant.outputs(result.params, x)) for x in states]
+        plot_fit([*records, *checks], predicted, folder / "fit.png", title=f"fit from {title}",
+                 held_out=len(checks))
 
     commit_folder(target, fill)
