@@ -42,11 +42,13 @@ CANDIDATES = (
 
 def rig_start() -> sysid.Params:
     """The lab's constants: J_hub 0.002 kg m², arm 0.06 kg × 0.45 m, tip 0.05 kg, Rm 3.29 Ω,
-    Kg 48.4, Km 0.0107, the flexible mode at about 1.8 Hz; horizontal."""
+    Kg 48.4, Km 0.0107, the flexible mode at about 1.8 Hz; horizontal. Guesses for what the
+    lab does not give: the arm mode 2 % damped, 5 mN m of hub friction."""
     params, _ = from_rig(sysid.load_params("quanser2010"), hub_inertia=0.002, arm_mass=0.06,
                          arm_length=ARM_LENGTH, tip_mass=0.05, Rm=3.29, Kg=48.4, Km=0.0107,
                          mode_hz=1.8, vertical=False)
-    return params
+    damping = 2 * 0.02 * float(np.sqrt(params.Ks * params.Jl))
+    return params.replace(Bl=damping, Tc=0.005)
 
 
 def load_station(path: Path, start: sysid.Params) -> tuple[sysid.Experiment, float]:
