@@ -148,7 +148,8 @@ def fit(
     if not continuity_weight >= 0:
         raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
     ties = _check_ties(ties, free, plant)
-    init = init.replace(**{follower: getattr(init, leader) for follower, leader in ties})
+    if ties:
+        init = init.replace(**{follower: getattr(init, leader) for follower, leader in ties})
     check_records(records, init, free=free, segment_duration=segment_duration,
                   estimate_x0=estimate_x0, max_samples=max_samples, plant=plant)
     origin = init

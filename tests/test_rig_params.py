@@ -132,7 +132,7 @@ def test_a_long_figure_title_wraps_inside_the_figure():
     assert box.x0 >= 0 and box.x1 <= fig.bbox.x1 and "\n" in fig._suptitle.get_text()
 
 
-def test_a_tie_fits_one_unknown_for_two_parameters(logs, tmp_path):
+def test_a_tie_fits_one_unknown_for_two_parameters(logs, tmp_path, capsys):
     truth = sysid.load_params("quanser2010")
     truth = truth.replace(Kt=truth.Km)  # a rig whose torque constant equals its back-emf one
     rng = np.random.default_rng(7)
@@ -150,8 +150,10 @@ def test_a_tie_fits_one_unknown_for_two_parameters(logs, tmp_path):
         with pytest.raises(ValueError, match=fragment):
             sysid.fit(log, start, free=("Ks", "Jl", "Km"), ties=ties)
     _, paths = logs
+    capsys.readouterr()
     assert main(["fit", paths[0], "--init", "quanser2010", "--free", "Ks,Jl,Km", "--tie",
                  "Kt=Km", "--out", str(tmp_path / "t")]) == 0
+    assert "(tied to Km)" in capsys.readouterr().out
     written = json.loads((tmp_path / "t" / "result.json").read_text())
     assert written["ties"] == {"Kt": "Km"}
     assert written["params"]["Kt"]["value"] == written["params"]["Km"]["value"]

@@ -126,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
                       for c in plant.measured}
     truth = _sidecar_truth(records)
     print(_fit_table(result, truth))
+    for follower, leader in sorted(ties.items()):
+        print(f"{follower:<10} {float(getattr(result.params, follower)):13.6g} (tied to {leader})")
     _print_fit_summary(result, validation)
     if comparison is not None and len(checks) > 1:
         for text, scores in zip(args.validate, comparison.fit_percent, strict=True):
