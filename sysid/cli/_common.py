@@ -174,13 +174,23 @@ def json_and_plot_paths(args: argparse.Namespace, command: str
 # --- arguments -------------------------------------------------------------------------------
 
 
-def add_params_arguments(command: argparse.ArgumentParser, *, required: bool = True) -> None:
-    """``--params`` and its ``--set`` overrides."""
-    command.add_argument("--params", required=required, metavar="SET|PATH.json",
-                         help="a named parameter set (quanser2010, thesis_vertical) or a JSON "
-                         "file (e.g. a fit's params.json)")
+def add_params_arguments(command: argparse.ArgumentParser, *, required: bool = True,
+                         flag: str = "--params", what: str = "parameters") -> None:
+    """``flag`` (``--params``, or ``--init`` for a fit's start) and its ``--set`` overrides."""
+    command.add_argument(flag, required=required, metavar="SET|PATH.json",
+                         help=f"{what}: a named set (quanser2010, thesis_vertical) or a JSON "
+                         "file (e.g. a fit's params.json; it may name a \"base\" set)")
     command.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                         help="override parameters (SI), e.g. --set Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+                         help="override them (SI; any parameter the plant reads), e.g. --set "
+                         "Ks=1.1 --set Jl=2e-3,Bl=1e-4")
+
+
+def add_data_argument(command: argparse.ArgumentParser, *, what: str = "logs") -> None:
+    """The positional ``DATA`` logs of a command that reads them."""
+    command.add_argument("data", nargs="+", metavar="DATA",
+                         help=f"{what}: delimited text (.csv, .txt, .tsv, .dat), .npz, .mat, or "
+                         "a Quanser flexible-link folder, each optionally cropped as "
+                         "PATH@START:STOP (seconds)")
 
 
 def add_model_arguments(command: argparse.ArgumentParser) -> None:

@@ -14,6 +14,7 @@ import sysid
 from ..simulate import METHODS
 from ._common import (
     CommandError,
+    add_data_argument,
     add_log_arguments,
     add_output_options,
     add_params_arguments,
@@ -38,9 +39,7 @@ def register(commands) -> None:
         "(DIR/compare-1.png, ...).",
     )
     cmp_.set_defaults(handler=run, prog=cmp_.prog)
-    cmp_.add_argument("data", nargs="+", metavar="DATA",
-                      help="log files (.csv/.txt/.tsv/.dat, .npz, .mat, or a Quanser "
-                      "flexible-link folder), each optionally cropped as PATH@START:STOP")
+    add_data_argument(cmp_, what="the logs to score")
     add_params_arguments(cmp_)
     add_plant_argument(cmp_)
     cmp_.add_argument("--method", choices=METHODS, default="zoh",

@@ -17,8 +17,10 @@ from .. import data, fit_checks
 from ..simulate import METHODS
 from ._common import (
     CommandError,
+    add_data_argument,
     add_log_arguments,
     add_output_options,
+    add_params_arguments,
     add_plant_argument,
     commit_folder,
     max_samples,
@@ -41,14 +43,8 @@ def register(commands) -> None:
         "(usable by --params/--init) and DIR/fit.png.",
     )
     fit.set_defaults(handler=run, prog=fit.prog)
-    fit.add_argument("data", nargs="+", metavar="DATA",
-                     help="log files (.csv, .npz, .mat, or a Quanser flexible-link folder), "
-                     "each optionally cropped as PATH@START:STOP (seconds)")
-    fit.add_argument("--init", required=True, metavar="SET|PATH.json",
-                     help="starting parameters: a named set or a JSON file")
-    fit.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override starting parameters (SI; any the plant reads, e.g. "
-                     "Ks2=…, u0=…, gs=…)")
+    add_data_argument(fit, what="the logs to fit")
+    add_params_arguments(fit, flag="--init", what="the starting parameters")
     add_plant_argument(fit)
     fit.add_argument("--free", default=",".join(sysid.DEFAULT_FREE), metavar="NAMES",
                      help="comma-separated free parameters (default %(default)s)")

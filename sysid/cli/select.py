@@ -16,8 +16,10 @@ import sysid
 from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate
 from ._common import (
     CommandError,
+    add_data_argument,
     add_log_arguments,
     add_output_options,
+    add_params_arguments,
     commit_folder,
     max_samples,
     parameters,
@@ -38,15 +40,10 @@ def register(commands) -> None:
         "validation logs) and DIR/params.json (the chosen fit, usable by --params/--init).",
     )
     sel.set_defaults(handler=run, prog=sel.prog)
-    sel.add_argument("data", nargs="+", metavar="DATA",
-                     help="estimation logs (.csv, .npz, .mat, or a Quanser flexible-link "
-                     "folder), each optionally PATH@START:STOP")
+    add_data_argument(sel, what="the estimation logs")
     sel.add_argument("--validate", nargs="+", required=True, metavar="DATA",
                      help="held-out logs the candidates are ranked on (same forms as DATA)")
-    sel.add_argument("--init", required=True, metavar="SET|PATH.json",
-                     help="starting parameters shared by the candidates (a named set or JSON)")
-    sel.add_argument("--set", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
-                     help="override starting parameters (SI), e.g. Ks2=6,Jl2=4e-4,c2=1")
+    add_params_arguments(sel, flag="--init", what="the candidates' shared start")
     sel.add_argument("--candidates", required=True, metavar="SPEC[;SPEC…]",
                      help="';'-separated candidates, each 'PLANT [free=A,B,…] [delay=D|LO:HI] "
                      "[method=zoh|ode] [NAME=VALUE …]', e.g. 'flexjoint free=Ks,Jl,Km,Kt,Tc; "
