@@ -206,8 +206,8 @@ def load_experiment(
     :class:`DataError`.
     """
     path = Path(path)
-    settings = _loader_settings(path, units=units, delimiter=delimiter, time_unit=time_unit,
-                                scale=scale, time_tolerance=time_tolerance)
+    factors = _check_options(path, units=units, delimiter=delimiter, time_unit=time_unit,
+                             scale=scale, time_tolerance=time_tolerance)
     if path.is_dir() and (path / "data_vm.mat").is_file():
         record = load_quanser_flexlink(path)
         if scale or time_unit != "s" or units != "rad" or columns is not None:
@@ -242,7 +242,7 @@ def load_experiment(
         labels = {ours: f"{kind} {theirs!r}" for ours, theirs in names.items()}
     _check_count(path, len(signals["t"]))
     signals["t"] = signals["t"] * TIME_UNITS[time_unit]
-    for ours, factor in settings["scale"].items():
+    for ours, factor in factors.items():
         signals[ours] = signals[ours] * factor
     if units == "deg":
         signals["theta"] = np.deg2rad(signals["theta"])
@@ -250,7 +250,7 @@ def load_experiment(
     dt = _check_time(signals["t"], path, labels["t"], time_tolerance)
     _check_interval(dt, path, labels["t"], time_unit)
     metadata.update({"units": dict(SIGNAL_UNITS), "file_units": units, "columns": sources,
-                     "time_unit": time_unit, "scale": settings["scale"]})
+                     "time_unit": time_unit, "scale": factors})
     sidecar = read_sidecar(path)
     if sidecar is not None:
         metadata["sidecar"] = sidecar
@@ -258,8 +258,9 @@ def load_experiment(
     return _window(record, start=start, stop=stop, resample_dt=resample)
 
 
-def _loader_settings(path: Path, *, units, delimiter, time_unit, scale, time_tolerance) -> dict:
-    """Check the loader's options before the file is read; the scales as a plain dict."""
+def _check_options(path: Path, *, units, delimiter, time_unit, scale, time_tolerance
+                   ) -> dict[str, float]:
+    """Check the loader's options before the file is read; the scale factors as floats."""
     if units not in ANGLE_UNITS:
         raise DataError(f"{path}: units must be one of {', '.join(ANGLE_UNITS)}, got {units!r}",
                         argument="units")
@@ -286,7 +287,7 @@ def _loader_settings(path: Path, *, units, delimiter, time_unit, scale, time_tol
             raise DataError(f"{path}: scale {name}={value!r} must be a finite, nonzero number",
                             argument="scale")
         factors[name] = factor
-    return {"scale": factors}
+    return factors
 
 
 def _check_interval(dt: float, path: Path, column: str, time_unit: str) -> None:

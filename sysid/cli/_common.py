@@ -404,6 +404,14 @@ def warn_reversed_deflections(records: list, texts: list[str], params) -> None:
                   f"way, pass --scale alpha={factor:g}", flush=True)
 
 
+_SYMBOLS = {"theta": "θ", "alpha": "α"}
+
+
+def fit_cells(scores: Mapping[str, float]) -> str:
+    """Per-channel FIT percentages as one line: ``θ 99.12 %, α 97.80 %``."""
+    return ", ".join(f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items())
+
+
 def add_plant_argument(command: argparse.ArgumentParser) -> None:
     """``--plant``: the model structure (default: the one the parameter file records, else
     flexjoint)."""

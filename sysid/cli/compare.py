@@ -20,13 +20,12 @@ from ._common import (
     add_params_arguments,
     add_plant_argument,
     commit_folder,
+    fit_cells,
     parameters,
     plan_folder,
     read_logs,
     warn_reversed_deflections,
 )
-
-_SYMBOLS = {"theta": "θ", "alpha": "α"}
 
 
 def register(commands) -> None:
@@ -72,12 +71,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"{label} ({plant.spec}, {args.method}), open loop {start}:")
     for text, scores, white in zip(args.data, comparison.fit_percent, comparison.whiteness,
                                    strict=True):
-        cells = ", ".join(f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items())
         coloured = [c for c, test in white.items() if not test.white]
         note = f" (residuals of {', '.join(coloured)} not white)" if coloured else ""
-        print(f"  {text}: FIT {cells}{note}")
+        print(f"  {text}: FIT {fit_cells(scores)}{note}")
     mean = {c: float(np.mean([f[c] for f in comparison.fit_percent])) for c in plant.measured}
-    print("  mean: FIT " + ", ".join(f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in mean.items()))
+    print(f"  mean: FIT {fit_cells(mean)}")
     document = {
         "params": label, "plant": plant.spec, "method": args.method,
         "initial_state": "rest" if args.from_rest else "estimated",

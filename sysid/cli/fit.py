@@ -23,6 +23,7 @@ from ._common import (
     add_params_arguments,
     add_plant_argument,
     commit_folder,
+    fit_cells,
     max_samples,
     parameters,
     plan_folder,
@@ -127,8 +128,7 @@ def run(args: argparse.Namespace) -> int:
     _print_fit_summary(result, validation)
     if comparison is not None and len(checks) > 1:
         for text, scores in zip(args.validate, comparison.fit_percent, strict=True):
-            print(f"  validation {text}: " + ", ".join(
-                f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items()))
+            print(f"  validation {text}: {fit_cells(scores)}")
     for line in fit_checks.start_offsets(result, records, plant=plant):
         print(f"warning: {line}")
     _write_fit(target, result, records, checks, comparison, validation, args, title=label,
@@ -212,15 +212,9 @@ def _fit_table(result, truth: dict[str, float] | None) -> str:
     return "\n".join(lines)
 
 
-_SYMBOLS = {"theta": "θ", "alpha": "α"}
-
-
 def _print_fit_summary(result, validation) -> None:
-    def channels(scores: dict[str, float]) -> str:
-        return ", ".join(f"{_SYMBOLS.get(c, c)} {v:.2f} %" for c, v in scores.items())
-
-    fits = "; ".join(channels(f) for f in result.fit_percent)
-    print(f"FIT: {fits}" + (f" | validation: {channels(validation)}" if validation else ""))
+    fits = "; ".join(fit_cells(f) for f in result.fit_percent)
+    print(f"FIT: {fits}" + (f" | validation: {fit_cells(validation)}" if validation else ""))
     status = "converged" if result.converged else "NOT converged"
     print(f"{status} after {result.iterations} Levenberg-Marquardt iterations, "
           f"loss {result.loss:.6g}")
