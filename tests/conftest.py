@@ -1,5 +1,5 @@
 """Test configuration: float64 on, as identification needs (the library never flips it), and
-one persistent XLA compilation cache for the whole session.
+one persistent XLA compilation cache for the whole session, and the longest test files first.
 
 The cache lives in a temporary folder made for this session and removed after it. It is set
 through the environment before JAX is imported, so the pytest-xdist workers (started after
@@ -24,6 +24,19 @@ import jax  # noqa: E402  (after the cache settings, which JAX reads at import)
 jax.config.update("jax_enable_x64", True)
 
 SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
+
+
+# The files that take longest (seconds of the 2-core VM, measured 2026-12-16), started first:
+# pytest-xdist's ``--dist loadfile`` hands files to workers in collection order, so a long
+# file collected last would run alone at the end while the other worker sits idle.
+LONGEST_FIRST = ("test_notebooks.py", "test_simulate.py", "test_control.py",
+                 "test_identify.py", "test_plants.py", "test_select.py", "test_shaping.py",
+                 "test_real_flexlink.py", "test_outputs.py", "test_analysis.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
 
 
 def pytest_unconfigure(config):

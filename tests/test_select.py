@@ -135,17 +135,22 @@ def test_coulomb_friction_with_the_linear_method_is_refused_in_one_line(tmp_path
     assert not (tmp_path / "f").exists()
 
 
-def test_select_command_writes_the_table_json_figure_and_params(tmp_path, capsys):
+def test_select_command_writes_the_table_json_figure_and_params(tmp_path, capsys,
+                                                               joint_selection):
+    # the joint selection's problem through the CLI (record lengths, candidates and the
+    # parameter structure alike, so its compiled fits are reused): one file, cut by @START:STOP
     path = tmp_path / "log.csv"
-    sysid.save_experiment(_log(Q, "flexjoint", 7, 2000), path)
+    sysid.save_experiment(_log(Q, "flexjoint", 7, 4500), path)
     out = tmp_path / "sel"
-    assert main(["select", f"{path}@0:2.5", "--validate", f"{path}@2.5:", "--init",
-                 "quanser2010", "--set", "Ks=1.0,Jl=0.003,Km=0.01", "--candidates",
-                 "flexjoint free=Ks,Jl; flexjoint free=Ks,Jl,Km,Kt", "--out", str(out)]) == 0
+    start = ",".join(f"{name}={float(getattr(START, name))!r}"
+                     for name in ("Ks", "Jl", "Km", "Kt", "Jl2", "Ks2", "Bl2", "c2"))
+    assert main(["select", f"{path}@0:6", "--validate", f"{path}@6:", "--init",
+                 "quanser2010", "--set", start, "--candidates", f"{SMALL}; {BIG}",
+                 "--no-cross-check", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "held-out theta" in printed and "chosen: flexjoint free=Ks,Jl,Km,Kt" in printed
+    assert "held-out theta" in printed and f"chosen: {SMALL}" in printed
     doc = json.loads((out / "select.json").read_text())
-    assert [r["candidate"] for r in doc["ranked"]][0] == "flexjoint free=Ks,Jl,Km,Kt"
+    assert [r["candidate"] for r in doc["ranked"]][0] == SMALL
     assert doc["ranked"][0]["held_out_fit_percent"]["alpha"] > 95
     assert (out / "select.png").read_bytes()[:4] == b"\x89PNG"
     fitted = sysid.load_params(out / "params.json")
