@@ -36,6 +36,8 @@ ARM_LENGTH = 0.45
 CANDIDATES = (
     "flexjoint free=Ks,Jl,Km,Kt",
     "flexjoint free=Ks,Jl,Km,Kt,Beq,Bl,u0",
+    "flexjoint free=Ks,Jl,Km,Kt,Tc",
+    "flexjoint free=Ks,Jl,Km,Kt,Tc,Beq,Bl",
     "flexjoint free=Ks,Jl,Km,Kt,Beq,Bl,u0,Tc delay=0:3",
 )
 
@@ -43,12 +45,26 @@ CANDIDATES = (
 def rig_start() -> sysid.Params:
     """The lab's constants: J_hub 0.002 kg m², arm 0.06 kg × 0.45 m, tip 0.05 kg, Rm 3.29 Ω,
     Kg 48.4, Km 0.0107, the flexible mode at about 1.8 Hz; horizontal. Guesses for what the
-    lab does not give: the arm mode 2 % damped, 5 mN m of hub friction."""
+    lab does not give: the arm mode 2 % damped, 20 mN m of hub friction (the logs' hub
+    stands still through loop voltages of 0.2-0.4 V, :func:`hub_sticking`)."""
     params, _ = from_rig(sysid.load_params("quanser2010"), hub_inertia=0.002, arm_mass=0.06,
                          arm_length=ARM_LENGTH, tip_mass=0.05, Rm=3.29, Kg=48.4, Km=0.0107,
                          mode_hz=1.8, vertical=False)
     damping = 2 * 0.02 * float(np.sqrt(params.Ks * params.Jl))
-    return params.replace(Bl=damping, Tc=0.005)
+    return params.replace(Bl=damping, Tc=0.02)
+
+
+def hub_sticking(record: sysid.Experiment, window: float = 0.05) -> dict[str, float]:
+    """How often the hub stands still (moves at most 1.5 mrad, about one count of the log's
+    3-decimal angle, over ``window`` s) by the size of the logged voltage: the fraction per
+    band of |u| [V]. A hub that sticks through loop voltages is held by static friction."""
+    half = max(1, int(round(window / 2 / record.dt)))
+    theta = np.asarray(record.theta)
+    still = np.abs(theta[2 * half:] - theta[:-2 * half]) <= 0.0015
+    volts = np.abs(np.asarray(record.u)[half:-half])
+    bands = ((0.0, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 0.8), (0.8, np.inf))
+    return {f"{lo:g}-{hi:g} V": float(still[(volts >= lo) & (volts < hi)].mean())
+            for lo, hi in bands if np.any((volts >= lo) & (volts < hi))}
 
 
 def load_station(path: Path, start: sysid.Params) -> tuple[sysid.Experiment, float]:
@@ -78,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         record, sign = load_station(args.data / file, start)
         first, last = sysid.data.crop(record, 0, 5), sysid.data.crop(record, 5, None)
         halves[name] = last
+        sticking = hub_sticking(record)
+        print(f"{name}: hub still over 50 ms, by |u|: "
+              + ", ".join(f"{band} {100 * v:.0f} %" for band, v in sticking.items()))
         tick = time.perf_counter()
         selection = sysid.select(first, candidates, init=start, validate=last)
         seconds = time.perf_counter() - tick
@@ -85,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
               "held out 5-10 s")
         print(selection_table(selection))
         chosen[name] = selection.best
-        numbers[name] = {"alpha_sign": sign, "seconds": seconds, **selection.to_dict()}
+        numbers[name] = {"alpha_sign": sign, "seconds": seconds, "hub_still": sticking,
+                         **selection.to_dict()}
     for name, best in chosen.items():
         for other, last in halves.items():
             if other == name:

@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from .covariance import effective_samples, hac_meat
 from .metrics import WhitenessTest, fit_percent, whiteness
 from .params import PARAM_NAMES, Params
 from .simulate import simulate
@@ -60,6 +61,12 @@ class FitResult(NamedTuple):
     fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of the fitted arm mode. A
     suspect fit "converged" to something the data do not support; do not use its parameters
     without looking.
+
+    ``ci_method`` is the covariance the intervals come from (``"white"`` or ``"hac"``:
+    :mod:`sysid.covariance`), ``effective_samples`` each record's channels' effective
+    sample size (N for white residuals, about N (1 − ρ)/(1 + ρ) for AR(1) ones),
+    ``hac_bandwidth`` each record's Bartlett bandwidth [samples] where HAC was used, and
+    ``folds`` the :class:`~sysid.folds.Folds` of ``fit(folds=K)`` (else None).
     """
 
     params: Params
@@ -81,6 +88,10 @@ class FitResult(NamedTuple):
     verdict: str = "ok"
     suspect_reasons: tuple[str, ...] = ()
     plant: str = "flexjoint"
+    ci_method: str = "white"
+    effective_samples: list[dict[str, float]] = []
+    hac_bandwidth: list[float] = []
+    folds: Any = None  # a sysid.folds.Folds when fit(folds=K) was asked
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
@@ -111,12 +122,16 @@ class FitResult(NamedTuple):
             "correlation": np.where(np.isfinite(self.correlation), self.correlation,
                                     0.0)[:n_free, :n_free].tolist(),
             "verdict": self.verdict, "suspect_reasons": list(self.suspect_reasons),
+            "ci": self.ci_method,
+            "effective_samples_per_record": self.effective_samples,
+            "hac_bandwidth_per_record": self.hac_bandwidth or None,
+            "folds": None if self.folds is None else self.folds.to_dict(),
         }
 
 
 def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                method, plant, coulomb_smoothing, iterations, converged,
-               identifiability_tolerance) -> FitResult:
+               identifiability_tolerance, ci="white") -> FitResult:
     n_free = len(free)
     p = jac_z.shape[1]
     zp = np.asarray(z)[:n_free]
@@ -134,16 +149,39 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     jac_kept = jac[:, keep_columns]
 
     # Each (record, channel) block of residuals has its own noise level in normalised
-    # units, so the covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ over
-    # all rows (continuity included) and the meat over the data rows only.
+    # units, so the white covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ
+    # over all rows (continuity included) and the meat over the data rows only; the HAC one
+    # replaces each record's meat by the long-run variance of its per-sample scores.
     rn = np.asarray(r)
-    sizes = [seg.samples for seg in segs for _ in range(len(plant.measured))]
+    n_channels = len(plant.measured)
+    sizes = [seg.samples for seg in segs for _ in range(n_channels)]
     edges = np.cumsum([0] + sizes)
     inflate = edges[-1] / max(edges[-1] - len(keep_columns), 1)
+    scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
+                       coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
+    states, fits, white = (list(column) for column in zip(*scores, strict=True))
+    effective = [{c: effective_samples(np.asarray(seg.y_full[i]) - np.asarray(
+                      plant.outputs(params, x)[:, plant.output_names.index(c)]))
+                  for i, c in enumerate(plant.measured)}
+                 for seg, x in zip(segs, states, strict=True)]
+    if ci == "auto":
+        ci = "white" if all(test.white for record in white for test in record.values()) \
+            else "hac"
     meat = np.zeros((len(keep_columns),) * 2)
-    for start, stop in zip(edges[:-1], edges[1:], strict=True):
-        block = jac_kept[start:stop]
-        meat += inflate * float(np.mean(rn[start:stop] ** 2)) * (block.T @ block)
+    bandwidths = []
+    parameter_columns = slice(0, len(interior))
+    for k in range(len(segs)):
+        rows = [slice(edges[k * n_channels + c], edges[k * n_channels + c + 1])
+                for c in range(n_channels)]
+        if ci == "hac":
+            per_sample = sum(jac_kept[row] * rn[row, None] for row in rows)  # (N, p)
+            long_run = hac_meat(per_sample, bandwidth_columns=parameter_columns)
+            meat += inflate * long_run.omega
+            bandwidths.append(long_run.bandwidth)
+        else:
+            for row in rows:
+                block = jac_kept[row]
+                meat += inflate * float(np.mean(rn[row] ** 2)) * (block.T @ block)
     ident = _identifiability(jac[:edges[-1], interior], tuple(free[i] for i in interior),
                              identifiability_tolerance)
     _, s, vt = np.linalg.svd(jac_kept, full_matrices=False)
@@ -179,16 +217,14 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                               min(value * (1 + Z95 * spread), unit * coordinates[i].upper))
         else:
             std[name], ci95[name] = None, None
-    scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
-                        coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
-    states, fits, white = (list(column) for column in zip(*scores, strict=True))
     return FitResult(
         params=jax.tree.map(lambda v: float(v), params), free=free, std=std, ci95=ci95,
         at_bound=at_bound, covariance=covariance, correlation=correlation,
         x0=[np.asarray(x[0]) for x in starts], states=states, fit_percent=fits,
         whiteness=white, loss=loss, iterations=iterations, converged=converged,
         segments=[int(seg.u.shape[0]) for seg in segs], identifiability=ident,
-        plant=plant.spec,
+        plant=plant.spec, ci_method=ci, effective_samples=effective,
+        hac_bandwidth=bandwidths,
     )
 
 

@@ -27,13 +27,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .covariance import CI_METHODS
+from .errors import ArgumentError, ParamsError
 from .errors import FitError as FitError
-from .errors import ParamsError
 from .fit_checks import SUSPECT_FIT_PERCENT, check_records, suspect_reasons
 from .fit_problem import _coordinates, _measured, _Objective, _Problem, _records, _segment
 from .fit_result import FitResult as FitResult
 from .fit_result import Identifiability as Identifiability
 from .fit_result import _summarise, free_run
+from .folds import fold_check, fold_pieces
 from .limits import MAX_STATE_SAMPLES
 from .metrics import WhitenessTest
 from .model import COULOMB_SMOOTHING
@@ -80,6 +82,8 @@ def fit(
     plant: str | Plant | None = None,
     mode_search: Sequence[float] | None = MODE_SEARCH_SCALES,
     progress: Callable[[Progress], None] | None = None,
+    ci: str = "auto",
+    folds: int | None = None,
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
 
@@ -121,12 +125,30 @@ def fit(
     - ``min_fit_percent`` sets when the result's ``verdict`` is ``"suspect"`` (see
       :class:`FitResult`); ``max_samples`` bounds the Jacobian (residuals × unknowns).
 
+    - ``ci`` chooses the covariance behind ``std`` and ``ci95``: ``"white"`` (residuals
+      white within each record and channel), ``"hac"`` (heteroscedasticity- and
+      autocorrelation-consistent: Newey–West on the per-sample scores, Andrews' bandwidth,
+      Andrews–Monahan prewhitening; :mod:`sysid.covariance`) or ``"auto"`` (default: HAC
+      when the whiteness test of some record's channel rejects, else white). The result
+      says which it used and each channel's effective sample size.
+    - ``folds`` (K ≥ 2) refits the free parameters on K contiguous blocks of the record
+      (each record alone when there are several), warm-started from the estimate, and tests
+      whether the folds agree within their own intervals (:func:`sysid.folds.fold_check`);
+      ``result.folds`` holds each fold's estimates and held-out FIT and the model-error
+      flag.
+
     Before any work, :func:`check_records` refuses records too short for the unknowns.
 
     Stops when the relative decrease of the loss and the step are below ``tolerance``.
     Raises :class:`FitError` if the start cannot be simulated or the fit diverges.
     """
     plant = get_plant(plant)
+    if ci not in CI_METHODS:
+        raise ArgumentError(f"ci must be one of {CI_METHODS}, got {ci!r}", argument="ci")
+    if folds is not None and not (isinstance(folds, int) and not isinstance(folds, bool)
+                                  and folds >= 2):
+        raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
+                            argument="folds")
     plant.check_params(init, source="fit: init")
     records = _records(experiments)
     free = tuple(free)
@@ -152,6 +174,10 @@ def fit(
         init = init.replace(**{follower: getattr(init, leader) for follower, leader in ties})
     check_records(records, init, free=free, segment_duration=segment_duration,
                   estimate_x0=estimate_x0, max_samples=max_samples, plant=plant)
+    if folds is not None:  # each fold must be long enough for the unknowns, before any work
+        check_records(fold_pieces(records, folds), init, free=free,
+                      segment_duration=segment_duration, estimate_x0=estimate_x0,
+                      max_samples=max_samples, plant=plant)
     origin = init
     groups = [group for group in plant.higher_mode_parameters if group[0] in free]
     if mode_search and groups:
@@ -187,12 +213,30 @@ def fit(
                             plant=plant, coulomb_smoothing=coulomb_smoothing,
                             iterations=iterations,
                             converged=converged,
-                            identifiability_tolerance=identifiability_tolerance)
+                            identifiability_tolerance=identifiability_tolerance, ci=ci)
     except ParamsError as err:  # e.g. an exp() that overflowed to inf
         raise FitError(f"the fit ended outside the physical laws: {err}") from None
     reasons = suspect_reasons(result, origin, records, min_fit_percent=min_fit_percent,
                               plant=plant)
-    return result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)
+    result = result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)
+    if folds is None:
+        return result
+
+    def refit(piece, start):
+        return fit(piece, start, free=free, bounds=bounds, ties=dict(ties), method=method,
+                   estimate_x0=estimate_x0, segment_duration=segment_duration,
+                   continuity_weight=continuity_weight, coulomb_smoothing=coulomb_smoothing,
+                   warm_start_steps=0, max_iterations=max_iterations, tolerance=tolerance,
+                   identifiability_tolerance=identifiability_tolerance,
+                   min_fit_percent=min_fit_percent, max_samples=max_samples, plant=plant,
+                   mode_search=None, ci=ci)
+
+    def score(pieces, params):
+        return compare(pieces, params, method=method, plant=plant,
+                       coulomb_smoothing=coulomb_smoothing)
+
+    return result._replace(folds=fold_check(records, result, folds=folds, refit=refit,
+                                            compare=score))
 
 
 def _check_ties(ties: Mapping[str, str] | None, free: tuple[str, ...], plant: Plant
@@ -429,7 +473,7 @@ def compare(
     plant = get_plant(plant)
     records = _records(experiments)
     if estimate_x0:
-        result = fit(records, params, free=(), method=method, warm_start_steps=0,
+        result = fit(records, params, free=(), method=method, warm_start_steps=0, ci="white",
                      coulomb_smoothing=coulomb_smoothing, plant=plant)
         return Comparison(result.x0, result.states, result.fit_percent, result.whiteness)
     x0s, scores = [], []

@@ -321,7 +321,8 @@ def _fit_candidate(candidate, plant, start, records, checks, cross_check, progre
     modes = _modes_hz(result, plant)
     recheck = None
     if cross_check and modes:
-        again = fit(checks, result.params, free=candidate.free, method=method, plant=plant,
+        interior = tuple(n for n in candidate.free if n not in result.at_bound)  # e.g. 0
+        again = fit(checks, result.params, free=interior, method=method, plant=plant,
                     warm_start_steps=0, mode_search=None,
                     **{k: v for k, v in fit_options.items() if k != "mode_search"})
         recheck = _modes_hz(again, plant)

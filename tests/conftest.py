@@ -31,7 +31,8 @@ SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
 # file collected last would run alone at the end while the other worker sits idle.
 LONGEST_FIRST = ("test_notebooks.py", "test_simulate.py", "test_control.py",
                  "test_identify.py", "test_plants.py", "test_select.py", "test_shaping.py",
-                 "test_real_flexlink.py", "test_outputs.py", "test_analysis.py")
+                 "test_real_flexlink.py", "test_covariance.py", "test_outputs.py",
+                 "test_analysis.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -166,3 +166,14 @@ def test_select_command_writes_the_table_json_figure_and_params(tmp_path, capsys
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
         assert not (tmp_path / "bad").exists()
+
+
+def test_the_cross_check_refits_without_a_parameter_left_at_its_bound():
+    # Q has no arm damping (Bl = 0): a start with some ends at the bound 0, and the
+    # cross-check refit on the validation log holds it there instead of failing to start
+    record = _log(Q, "flexjoint", 11, 1500)
+    selection = sysid.select(record, ["flexjoint free=Ks,Jl,Km,Kt,Bl"],
+                             init=Q.replace(Bl=2e-4), validate=_log(Q, "flexjoint", 12, 1500))
+    best = selection.best
+    assert "Bl" in best.fit.at_bound and best.cross_check_hz is not None
+    assert best.cross_check_hz[0][0] == pytest.approx(F1, rel=0.01)

@@ -14,6 +14,7 @@ import numpy as np
 import sysid
 
 from .. import data, fit_checks
+from ..covariance import CI_METHODS
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -67,6 +68,14 @@ def register(commands) -> None:
     fit.add_argument("--validate", nargs="+", default=[], metavar="DATA",
                      help="logs to report the fitted model's FIT %% on (not fitted; "
                      "each from its own estimated initial state)")
+    fit.add_argument("--ci", choices=CI_METHODS, default="auto",
+                     help="covariance behind the intervals: white (white residuals), hac "
+                     "(coloured residuals: Newey-West, prewhitened) or auto (default: hac "
+                     "when the residuals of some log are not white)")
+    fit.add_argument("--folds", type=int, metavar="K",
+                     help="refit on K contiguous blocks of the log (each log alone when there "
+                     "are several) and flag a model error when they disagree beyond their "
+                     "intervals")
     fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
     fit.add_argument("--min-fit", type=float, default=fit_checks.SUSPECT_FIT_PERCENT, metavar="PCT",
                      help="a channel whose FIT %% is below this marks the result suspect "
@@ -92,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     target = plan_folder(args.out, "--out", force=args.force, command="fit", inputs=inputs)
     bounds = _bounds(args.bounds, free) if args.bounds else None
     ties = _ties(args.tie)
+    if args.folds is not None and args.folds < 2:
+        raise CommandError(f"--folds must be a whole number >= 2, got {args.folds}")
     if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
         raise CommandError(f"--segment must be a positive number of seconds, got {args.segment:g}")
     if not (math.isfinite(args.continuity) and args.continuity >= 0):
@@ -110,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
                            method=args.method,
                            segment_duration=args.segment, continuity_weight=args.continuity,
                            min_fit_percent=args.min_fit, plant=plant,
-                           progress=_show_progress)
+                           progress=_show_progress, ci=args.ci, folds=args.folds)
         comparison = (sysid.compare(checks, result.params, method=args.method, plant=plant)
                       if checks else None)
     except ValueError as err:
@@ -225,6 +236,13 @@ def _print_fit_summary(result, validation) -> None:
         if coloured:
             print(f"note: record {i + 1}: the residuals of {' and '.join(coloured)} are not "
                   "white (Ljung-Box, 1 %): the model leaves structure in the data")
+    effective = "; ".join(", ".join(f"{c} {n:.0f}" for c, n in record.items())
+                          for record in result.effective_samples)
+    basis = ("HAC (coloured residuals; Newey-West, prewhitened)" if result.ci_method == "hac"
+             else "white residuals")
+    print(f"intervals: {basis}; effective samples per channel: {effective}")
+    if result.folds is not None:
+        print(result.folds.summary())
     for combo in result.identifiability.unidentifiable:
         product = " · ".join(f"{k}^{v:g}" for k, v in combo.items())
         print(f"warning: the data cannot determine {product}: fix one of "
