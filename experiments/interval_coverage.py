@@ -9,6 +9,7 @@ counts how often ``fit(folds=3)`` flags a model error on chirp logs of the right
 and of a two-mode link fitted as a flexible joint.
 
     python experiments/interval_coverage.py [--seeds 200] [--flag-seeds 100] [--json F]
+        [--methods white,hac,auto,bootstrap] [--noises "white,AR(1) rho 0.9"]
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ NOISES = {  # name: (rho, stationary sigma [rad], encoder counts per revolution 
     "quantised + AR(1) rho 0.9": (0.9, 1e-3, 4096),
 }
 METHODS = ("white", "hac", "auto")
+"""The interval methods compared by default (``--methods`` adds ``bootstrap``)."""
 
 
 def ar1(rng: np.random.Generator, rho: float, sigma: float, shape: tuple[int, int]) -> np.ndarray:
@@ -103,10 +105,16 @@ def covered(result: sysid.FitResult) -> dict[str, bool]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=200)
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="comma-separated ci options (also: bootstrap)")
+    parser.add_argument("--noises", default=",".join(NOISES),
+                        help="comma-separated noise kinds, of: " + ", ".join(NOISES))
     parser.add_argument("--flag-seeds", type=int, default=100,
                         help="seeds of the model-error flag study (0: skip it)")
     parser.add_argument("--json", help="write the table here")
     args = parser.parse_args(argv)
+    methods = tuple(m.strip() for m in args.methods.split(","))
+    noises = {name: NOISES[name.strip()] for name in args.noises.split(",")}
     table = {}
     if args.flag_seeds:
         tick = time.perf_counter()
@@ -114,13 +122,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"model-error flag (3 folds, chirp logs, {args.flag_seeds} seeds): "
               + ", ".join(f"{k} {100 * v:.0f} %" for k, v in table["model-error flag"].items())
               + f" ({time.perf_counter() - tick:.0f} s)", flush=True)
-    for noise, (rho, sigma, counts) in (NOISES.items() if args.seeds > 0 else ()):
+    for noise, (rho, sigma, counts) in (noises.items() if args.seeds > 0 else ()):
         tick = time.perf_counter()
-        hits = {m: dict.fromkeys(FREE, 0) for m in METHODS}
+        hits = {m: dict.fromkeys(FREE, 0) for m in methods}
         chose_hac = 0
         for seed in range(args.seeds):
             record = coloured_log(seed, rho, sigma, counts)
-            for method in METHODS:
+            for method in methods:
                 result = sysid.fit(record, START, free=FREE, ci=method)
                 for name, inside in covered(result).items():
                     hits[method][name] += inside

@@ -18,10 +18,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-CI_METHODS = ("auto", "white", "hac")
+CI_METHODS = ("auto", "white", "hac", "bootstrap")
 """How :func:`sysid.fit` computes its intervals: ``"white"`` (residuals white within each
-record and channel), ``"hac"`` (:func:`hac_meat`) or ``"auto"`` (HAC where the whiteness
-test rejects on any record or channel, else white)."""
+record and channel), ``"hac"`` (:func:`hac_meat`), ``"auto"`` (HAC where the whiteness
+test rejects on any record or channel, else white) or ``"bootstrap"`` (moving blocks of
+the residuals, batched warm refits: :mod:`sysid.bootstrap`)."""
 
 MAX_PREWHITEN_EIGENVALUE = 0.99
 """The cap on the singular values of the VAR(1) prewhitening matrix (Andrews and Monahan

@@ -66,7 +66,9 @@ class FitResult(NamedTuple):
     :mod:`sysid.covariance`), ``effective_samples`` each record's channels' effective
     sample size (N for white residuals, about N (1 − ρ)/(1 + ρ) for AR(1) ones),
     ``hac_bandwidth`` each record's Bartlett bandwidth [samples] where HAC was used, and
-    ``folds`` the :class:`~sysid.folds.Folds` of ``fit(folds=K)`` (else None).
+    ``folds`` the :class:`~sysid.folds.Folds` of ``fit(folds=K)`` (else None). With
+    ``ci_method="bootstrap"`` the intervals are the resamples' percentiles
+    (:mod:`sysid.bootstrap`): ``bootstrap_samples`` kept, each record's block length.
     """
 
     params: Params
@@ -92,6 +94,8 @@ class FitResult(NamedTuple):
     effective_samples: list[dict[str, float]] = []
     hac_bandwidth: list[float] = []
     folds: Any = None  # a sysid.folds.Folds when fit(folds=K) was asked
+    bootstrap_block_length: list[int] = []
+    bootstrap_samples: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
@@ -126,6 +130,9 @@ class FitResult(NamedTuple):
             "effective_samples_per_record": self.effective_samples,
             "hac_bandwidth_per_record": self.hac_bandwidth or None,
             "folds": None if self.folds is None else self.folds.to_dict(),
+            "bootstrap": ({"samples": self.bootstrap_samples,
+                           "block_length_per_record": self.bootstrap_block_length}
+                          if self.ci_method == "bootstrap" else None),
         }
 
 
@@ -164,6 +171,8 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                       plant.outputs(params, x)[:, plant.output_names.index(c)]))
                   for i, c in enumerate(plant.measured)}
                  for seg, x in zip(segs, states, strict=True)]
+    if ci == "bootstrap":  # the states' rows; the parameters' are replaced by the resamples
+        ci = "hac"
     if ci == "auto":
         ci = "white" if all(test.white for record in white for test in record.values()) \
             else "hac"

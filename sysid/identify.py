@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .bootstrap import BOOTSTRAP_SAMPLES, apply_bootstrap, bootstrap_draws
 from .covariance import CI_METHODS
 from .errors import ArgumentError, ParamsError
 from .errors import FitError as FitError
@@ -84,6 +85,8 @@ def fit(
     progress: Callable[[Progress], None] | None = None,
     ci: str = "auto",
     folds: int | None = None,
+    bootstrap_samples: int = BOOTSTRAP_SAMPLES,
+    seed: int = 0,
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
 
@@ -130,7 +133,10 @@ def fit(
       autocorrelation-consistent: Newey–West on the per-sample scores, Andrews' bandwidth,
       Andrews–Monahan prewhitening; :mod:`sysid.covariance`) or ``"auto"`` (default: HAC
       when the whiteness test of some record's channel rejects, else white). The result
-      says which it used and each channel's effective sample size.
+      says which it used and each channel's effective sample size. ``"bootstrap"``:
+      percentile intervals of ``bootstrap_samples`` moving-block resamples of the residuals,
+      refitted from the estimate in batches (:mod:`sysid.bootstrap`; ``seed`` seeds the
+      blocks).
     - ``folds`` (K ≥ 2) refits the free parameters on K contiguous blocks of the record
       (each record alone when there are several), warm-started from the estimate, and tests
       whether the folds agree within their own intervals (:func:`sysid.folds.fold_check`);
@@ -145,6 +151,10 @@ def fit(
     plant = get_plant(plant)
     if ci not in CI_METHODS:
         raise ArgumentError(f"ci must be one of {CI_METHODS}, got {ci!r}", argument="ci")
+    if ci == "bootstrap" and not (isinstance(bootstrap_samples, int)
+                                  and 2 <= bootstrap_samples <= 100_000):
+        raise ArgumentError(f"bootstrap_samples must be a whole number in 2 … 100000, got "
+                            f"{bootstrap_samples!r}", argument="bootstrap_samples")
     if folds is not None and not (isinstance(folds, int) and not isinstance(folds, bool)
                                   and folds >= 2):
         raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
@@ -216,6 +226,17 @@ def fit(
                             identifiability_tolerance=identifiability_tolerance, ci=ci)
     except ParamsError as err:  # e.g. an exp() that overflowed to inf
         raise FitError(f"the fit ended outside the physical laws: {err}") from None
+    if ci == "bootstrap":
+        rows = [plant.output_names.index(name) for name in plant.measured]
+        fitted = [np.asarray(plant.outputs(result.params, x))[:, rows].T
+                  for x in result.states]
+        draws, lengths = bootstrap_draws(objective, z, fitted,
+                                         [np.asarray(seg.y_full) for seg in segs],
+                                         samples=bootstrap_samples, seed=seed,
+                                         project=objective.project)
+        if draws.shape[0] < 2:
+            raise FitError("the bootstrap refits all failed to simulate")
+        result = apply_bootstrap(result, draws, coordinates, lengths)
     reasons = suspect_reasons(result, origin, records, min_fit_percent=min_fit_percent,
                               plant=plant)
     result = result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import sysid
+from sysid.bootstrap import block_indices
 from sysid.cli import main
 from sysid.covariance import andrews_bandwidth, bartlett, effective_samples, hac_meat
 
@@ -155,3 +156,31 @@ def test_folds_of_several_records_are_the_records(tmp_path, capsys):
     assert main(["fit", str(path), "--init", "quanser2010", "--folds", "1",
                  "--out", str(tmp_path / "p")]) == 2
     assert not (tmp_path / "p").exists()
+
+
+def test_block_indices_are_whole_blocks_within_the_record():
+    rng = np.random.default_rng(0)
+    index = block_indices(1000, 30, rng)
+    assert index.shape == (1000,) and index.min() >= 0 and index.max() < 1000
+    blocks = index[:990].reshape(33, 30)
+    assert np.all(np.diff(blocks, axis=1) == 1)  # consecutive samples inside each block
+
+
+def test_bootstrap_intervals_agree_with_hac_and_are_seeded(tmp_path, capsys):
+    record = coverage.coloured_log(5, 0.9, 3e-3)
+    hac = sysid.fit(record, coverage.START, free=coverage.FREE, ci="hac")
+    boot = sysid.fit(record, coverage.START, free=coverage.FREE, ci="bootstrap",
+                     bootstrap_samples=60, seed=1)
+    assert boot.ci_method == "bootstrap" and boot.bootstrap_samples == 60
+    assert boot.bootstrap_block_length[0] > 5  # the AR(1) residuals need long blocks
+    for name in coverage.FREE:
+        width = boot.ci95[name][1] - boot.ci95[name][0]
+        assert 0.5 < width / (hac.ci95[name][1] - hac.ci95[name][0]) < 2.0, name
+        assert boot.ci95[name][0] < float(getattr(boot.params, name)) < boot.ci95[name][1]
+    again = sysid.fit(record, coverage.START, free=coverage.FREE, ci="bootstrap",
+                      bootstrap_samples=60, seed=1)
+    assert again.ci95 == boot.ci95
+    assert json.loads(json.dumps(boot.to_dict()))["bootstrap"]["samples"] == 60
+    with pytest.raises(sysid.ArgumentError, match="bootstrap_samples"):
+        sysid.fit(record, coverage.START, free=coverage.FREE, ci="bootstrap",
+                  bootstrap_samples=1)

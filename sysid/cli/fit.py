@@ -70,8 +70,9 @@ def register(commands) -> None:
                      "each from its own estimated initial state)")
     fit.add_argument("--ci", choices=CI_METHODS, default="auto",
                      help="covariance behind the intervals: white (white residuals), hac "
-                     "(coloured residuals: Newey-West, prewhitened) or auto (default: hac "
-                     "when the residuals of some log are not white)")
+                     "(coloured residuals: Newey-West, prewhitened), bootstrap (200 "
+                     "moving-block resamples, refitted) or auto (default: hac when the "
+                     "residuals of some log are not white)")
     fit.add_argument("--folds", type=int, metavar="K",
                      help="refit on K contiguous blocks of the log (each log alone when there "
                      "are several) and flag a model error when they disagree beyond their "
@@ -238,8 +239,10 @@ def _print_fit_summary(result, validation) -> None:
                   "white (Ljung-Box, 1 %): the model leaves structure in the data")
     effective = "; ".join(", ".join(f"{c} {n:.0f}" for c, n in record.items())
                           for record in result.effective_samples)
-    basis = ("HAC (coloured residuals; Newey-West, prewhitened)" if result.ci_method == "hac"
-             else "white residuals")
+    basis = {"hac": "HAC (coloured residuals; Newey-West, prewhitened)",
+             "bootstrap": f"moving-block bootstrap ({result.bootstrap_samples} resamples, "
+                          f"blocks of {', '.join(map(str, result.bootstrap_block_length))} "
+                          "samples)"}.get(result.ci_method, "white residuals")
     print(f"intervals: {basis}; effective samples per channel: {effective}")
     if result.folds is not None:
         print(result.folds.summary())
