@@ -66,16 +66,17 @@ def _segmented(y: np.ndarray, count: int, length: int, samples: int) -> np.ndarr
 
 
 def bootstrap_draws(objective, z, fitted: list[np.ndarray], measured: list[np.ndarray], *,
-                    samples: int, seed: int, project) -> tuple[np.ndarray, list[int]]:
+                    samples: int, seed: int) -> tuple[np.ndarray, list[int]]:
     """The refitted unknowns (S, P) of ``samples`` resamples (those whose refit failed to
     simulate are dropped) and each record's block length. ``fitted`` and ``measured`` are
-    per record the model's and the log's measured channels (m, N); ``project`` clips
-    the parameter coordinates into their bounds."""
+    per record the model's and the log's measured channels (m, N). Each step is clipped to
+    the bounds of the parameter coordinates, as the fit's are."""
     rng = np.random.default_rng(seed)
     problem = objective.problem
     residuals = [y - f for y, f in zip(measured, fitted, strict=True)]
     lengths = [block_length(e) for e in residuals]
     z = np.asarray(z, dtype=float)
+    n_free = len(objective.z_lower)
     draws = []
     for first in range(0, samples, _CHUNK):
         size = min(_CHUNK, samples - first)
@@ -97,7 +98,8 @@ def bootstrap_draws(objective, z, fitted: list[np.ndarray], measured: list[np.nd
             hessian += 1e-10 * np.einsum("bii->bi", hessian)[:, :, None] * np.eye(z.size)
             gradient = np.einsum("bri,br->bi", jac, r)
             step = -np.einsum("bij,bj->bi", np.linalg.pinv(hessian), gradient)
-            zb = np.stack([np.asarray(project(row)) for row in zb + step])
+            zb = zb + step
+            zb[:, :n_free] = np.clip(zb[:, :n_free], objective.z_lower, objective.z_upper)
         draws.append(zb[ok])
     return np.concatenate(draws), lengths
 

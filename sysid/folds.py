@@ -75,6 +75,13 @@ class Folds(NamedTuple):
                 f"intervals ({test}): {spread}")
 
 
+def check_folds(folds) -> None:
+    """Raise :class:`~sysid.ArgumentError` unless ``folds`` is a whole number ≥ 2."""
+    if not (isinstance(folds, int) and not isinstance(folds, bool) and folds >= 2):
+        raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
+                            argument="folds")
+
+
 def _pieces(records, folds: int) -> list[tuple[int, float, float]]:
     if len(records) > 1:
         return [(i, 0.0, float(r.t[-1] - r.t[0] + r.dt)) for i, r in enumerate(records)]
@@ -112,10 +119,9 @@ def fold_check(records, result, *, folds: int, refit: Callable, compare: Callabl
     """Refit ``result``'s free parameters on each fold (``refit(pieces, start)`` returns a
     :class:`~sysid.FitResult`; ``compare(pieces, params)`` a comparison with
     ``fit_percent``) and test that the folds agree. ``folds`` (≥ 2) contiguous blocks of a
-    single record; with several records each record is a fold and ``folds`` is ignored."""
-    if len(records) == 1 and not (isinstance(folds, int) and folds >= 2):
-        raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
-                            argument="folds")
+    single record; with several records each record is a fold (``folds`` is checked but
+    otherwise ignored)."""
+    check_folds(folds)
     pieces = _pieces(records, folds)
     fits, held = [], []
     for k, piece in enumerate(pieces):

@@ -36,7 +36,7 @@ from .fit_problem import _coordinates, _measured, _Objective, _Problem, _records
 from .fit_result import FitResult as FitResult
 from .fit_result import Identifiability as Identifiability
 from .fit_result import _summarise, free_run
-from .folds import fold_check, fold_pieces
+from .folds import check_folds, fold_check, fold_pieces
 from .limits import MAX_STATE_SAMPLES
 from .metrics import WhitenessTest
 from .model import COULOMB_SMOOTHING
@@ -155,10 +155,8 @@ def fit(
                                   and 2 <= bootstrap_samples <= 100_000):
         raise ArgumentError(f"bootstrap_samples must be a whole number in 2 … 100000, got "
                             f"{bootstrap_samples!r}", argument="bootstrap_samples")
-    if folds is not None and not (isinstance(folds, int) and not isinstance(folds, bool)
-                                  and folds >= 2):
-        raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
-                            argument="folds")
+    if folds is not None:
+        check_folds(folds)
     plant.check_params(init, source="fit: init")
     records = _records(experiments)
     free = tuple(free)
@@ -232,8 +230,7 @@ def fit(
                   for x in result.states]
         draws, lengths = bootstrap_draws(objective, z, fitted,
                                          [np.asarray(seg.y_full) for seg in segs],
-                                         samples=bootstrap_samples, seed=seed,
-                                         project=objective.project)
+                                         samples=bootstrap_samples, seed=seed)
         if draws.shape[0] < 2:
             raise FitError("the bootstrap refits all failed to simulate")
         result = apply_bootstrap(result, draws, coordinates, lengths)

@@ -102,8 +102,6 @@ def run(args: argparse.Namespace) -> int:
     target = plan_folder(args.out, "--out", force=args.force, command="fit", inputs=inputs)
     bounds = _bounds(args.bounds, free) if args.bounds else None
     ties = _ties(args.tie)
-    if args.folds is not None and args.folds < 2:
-        raise CommandError(f"--folds must be a whole number >= 2, got {args.folds}")
     if args.segment is not None and not (math.isfinite(args.segment) and args.segment > 0):
         raise CommandError(f"--segment must be a positive number of seconds, got {args.segment:g}")
     if not (math.isfinite(args.continuity) and args.continuity >= 0):
