@@ -6,10 +6,12 @@ stationary, (c) AR(1) ρ = 0.9 noise of 1e-3 rad and then a 4096-count encoder o
 Each seed's log is fitted from a start 10–20 % away (free Ks, Jl, Km, Kt) once per interval
 method; the script counts how often each parameter's interval holds the truth. It also
 counts how often ``fit(folds=3)`` flags a model error on chirp logs of the right structure
-and of a two-mode link fitted as a flexible joint.
+and of a two-mode link fitted as a flexible joint, and (``--resampling-seeds``) how much the
+intervals of one log change when it is read at 1 ms and decimated to 2 ms.
 
     python experiments/interval_coverage.py [--seeds 200] [--flag-seeds 100] [--json F]
         [--methods white,hac,auto,bootstrap] [--noises "white,AR(1) rho 0.9"]
+        [--resampling-seeds 40]
 """
 
 from __future__ import annotations
@@ -83,6 +85,31 @@ def chirp_log(params: sysid.Params, plant: str, seed: int,
                             alpha=np.asarray(traj.output("alpha")) + noise[1], dt=DT)
 
 
+def fine_log(seed: int, rho: float, sigma: float = 3e-3,
+             samples: int = 2 * SAMPLES) -> sysid.Experiment:
+    """One seed's log of the true plant sampled at 1 ms (the same PRBS, 0.1 s bits), AR(1)
+    output noise of ``rho`` per millisecond: the resampling study's log."""
+    dt = DT / 2
+    rng = np.random.default_rng(seed)
+    u = signals.prbs(samples, dt, amplitude=1.5, seed=seed, bit_time=0.1)
+    traj = sysid.simulate(TRUTH, u, dt=dt)
+    noise = ar1(rng, rho, sigma, (2, samples))
+    return sysid.Experiment(t=dt * np.arange(samples), u=u, theta=np.asarray(traj.theta)
+                            + noise[0], alpha=np.asarray(traj.alpha) + noise[1], dt=dt)
+
+
+def resampling_ratios(seeds: int, rho: float, ci: str = "auto") -> np.ndarray:
+    """(seeds, 4): each free parameter's std from the 2 ms decimation of :func:`fine_log`
+    over its std from the 1 ms log itself (1 where the intervals are the same)."""
+    ratios = []
+    for seed in range(seeds):
+        fine = fine_log(seed, rho)
+        std = [sysid.fit(record, START, free=FREE, ci=ci).std
+               for record in (fine, sysid.data.resample(fine, DT))]
+        ratios.append([std[1][name] / std[0][name] for name in FREE])
+    return np.array(ratios)
+
+
 def flag_rates(seeds: int, folds: int = 3) -> dict[str, float]:
     """How often ``fit(folds=...)`` raises the model-error flag on chirp logs of the right
     structure (flexjoint) and of a wrong one (a flexlink:2 log fitted as flexjoint)."""
@@ -111,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated noise kinds, of: " + ", ".join(NOISES))
     parser.add_argument("--flag-seeds", type=int, default=100,
                         help="seeds of the model-error flag study (0: skip it)")
+    parser.add_argument("--resampling-seeds", type=int, default=40,
+                        help="seeds of the 1 ms / 2 ms study (0: skip it)")
     parser.add_argument("--json", help="write the table here")
     args = parser.parse_args(argv)
     methods = tuple(m.strip() for m in args.methods.split(","))
@@ -121,6 +150,19 @@ def main(argv: list[str] | None = None) -> int:
         table["model-error flag"] = flag_rates(args.flag_seeds)
         print(f"model-error flag (3 folds, chirp logs, {args.flag_seeds} seeds): "
               + ", ".join(f"{k} {100 * v:.0f} %" for k, v in table["model-error flag"].items())
+              + f" ({time.perf_counter() - tick:.0f} s)", flush=True)
+    for rho in ((0.0, 0.95, 0.99) if args.resampling_seeds else ()):
+        tick = time.perf_counter()
+        ratios = resampling_ratios(args.resampling_seeds, rho)
+        within = np.mean(np.abs(ratios - 1) <= 0.15, axis=0)
+        table[f"resampling, AR(1) rho {rho} per ms"] = {
+            "mean_ratio": dict(zip(FREE, ratios.mean(0).tolist(), strict=True)),
+            "median_ratio": dict(zip(FREE, np.median(ratios, 0).tolist(), strict=True)),
+            "within_15_percent": dict(zip(FREE, within.tolist(), strict=True))}
+        print(f"2 ms std / 1 ms std, AR(1) rho {rho} per ms, {args.resampling_seeds} seeds: "
+              + "  ".join(f"{k} mean {m:.2f} median {d:.2f} ({100 * w:.0f} % within 15 %)"
+                          for k, m, d, w in zip(FREE, ratios.mean(0), np.median(ratios, 0),
+                                                within, strict=True))
               + f" ({time.perf_counter() - tick:.0f} s)", flush=True)
     for noise, (rho, sigma, counts) in (noises.items() if args.seeds > 0 else ()):
         tick = time.perf_counter()

@@ -1,6 +1,7 @@
 """The intervals on the real logs (issue 15, part 5): each log's chosen structure fitted on
 each half under ``ci="white"`` and ``ci="auto"``, whether one half's intervals hold the
-other half's estimates, and the fold test on the whole record.
+other half's estimates, and the fold test on the whole record; for the second rig's logs,
+recorded at 1 ms, also the intervals of the log as recorded against its 2 ms decimation.
 
 Logs: the SRV02 flexible link (``experiments/real_flexlink.py``'s chosen two-mode structure)
 and both stations of the second rig (``experiments/second_rig.py``'s chosen structures).
@@ -43,6 +44,22 @@ def _logs():
             yield f"second rig {name}", record, start, "flexjoint", chosen[name]
 
 
+def resampling(station: str, start: sysid.Params, plant: str, free: tuple[str, ...]) -> dict:
+    """The station's log fitted as recorded (1 ms) and decimated to 2 ms, ``ci="auto"``:
+    each parameter's 2 ms std over its 1 ms std (issue 15, part 3)."""
+    fits = {}
+    for label, dt in (("1 ms", None), ("2 ms", 0.002)):
+        record, _ = second_rig.load_station(second_rig.DATA / second_rig.STATIONS[station],
+                                            start, resample=dt)
+        fits[label] = sysid.fit(record, start, free=free, method="ode", plant=plant)
+    ratios = {p: (fits["2 ms"].std[p] / fits["1 ms"].std[p]
+                  if fits["2 ms"].std[p] and fits["1 ms"].std[p] else None) for p in free}
+    print(f"    2 ms std / 1 ms std (auto: {fits['1 ms'].ci_method} / {fits['2 ms'].ci_method}): "
+          + ", ".join(f"{p} {'-' if r is None else f'{r:.2f}'}" for p, r in ratios.items()),
+          flush=True)
+    return {"ratio": ratios, "used": [f.ci_method for f in fits.values()]}
+
+
 def _interval_text(result: sysid.FitResult, name: str) -> str:
     ci = result.ci95[name]
     return "none" if ci is None else f"{ci[0]:.4g} … {ci[1]:.4g}"
@@ -82,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         row["folds"] = folded.to_dict()
         row["seconds"] = time.perf_counter() - tick
         print(f"{name}: {folded.summary()} ({row['seconds']:.0f} s)", flush=True)
+        if name.startswith("second rig"):
+            row["resampling"] = resampling(name.removeprefix("second rig "), start, plant, free)
         table[name] = row
     if not table:
         print("skipped: no real logs under ../shared/data/real")

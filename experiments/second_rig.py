@@ -67,9 +67,11 @@ def hub_sticking(record: sysid.Experiment, window: float = 0.05) -> dict[str, fl
             for lo, hi in bands if np.any((volts >= lo) & (volts < hi))}
 
 
-def load_station(path: Path, start: sysid.Params) -> tuple[sysid.Experiment, float]:
-    """The station's log at 2 ms with α in the plant's sign, and the sign used."""
-    options = dict(columns="t=1,u=7,theta=2,alpha=3", time_unit="ms", resample=0.002)
+def load_station(path: Path, start: sysid.Params, resample: float | None = 0.002
+                 ) -> tuple[sysid.Experiment, float]:
+    """The station's log (at 2 ms, or ``resample=None``: as recorded, 1 ms) with α in the
+    plant's sign, and the sign used."""
+    options = dict(columns="t=1,u=7,theta=2,alpha=3", time_unit="ms", resample=resample)
     record = sysid.load_experiment(path, scale={"alpha": 1 / ARM_LENGTH}, **options)
     sign = -1.0 if deflection_sign(record, start).reversed else 1.0
     if sign < 0:

@@ -7,8 +7,9 @@ is the sandwich A⁻¹ Ω A⁻¹ with A = JᵀJ and Ω the long-run variance of 
 residuals give Ω = Σ_t g_t g_tᵀ's expectation, σ² JᵀJ per channel; residuals correlated in
 time (coloured measurement noise, a model that misses some dynamics) need the
 autocovariances of g_t too: :func:`hac_meat` is the Newey–West (Bartlett kernel) estimate
-with an Andrews (1991) AR(1) plug-in bandwidth, after Andrews and Monahan's (1992) VAR(1)
-prewhitening, which is what keeps it honest at autocorrelations near 1.
+with an Andrews (1991) AR(1) plug-in bandwidth, of the scores :func:`whitened_scores` gives
+after each residual channel is whitened by its own AR model. That prewhitening is what keeps
+the estimate honest at autocorrelations near 1 and the same whatever the sampling rate.
 """
 
 from __future__ import annotations
@@ -24,20 +25,13 @@ record and channel), ``"hac"`` (:func:`hac_meat`), ``"auto"`` (HAC where the whi
 test rejects on any record or channel, else white) or ``"bootstrap"`` (moving blocks of
 the residuals, batched warm refits: :mod:`sysid.bootstrap`)."""
 
-MAX_PREWHITEN_EIGENVALUE = 0.99
-"""The cap on the singular values of the VAR(1) prewhitening matrix (Andrews and Monahan
-used 0.97, which understates the variance of ρ = 0.98 noise 2.3 times): above it the
-recolouring (I − Φ)⁻¹ would amplify the estimate's own error without bound."""
-
 
 class LongRunVariance(NamedTuple):
-    """Ω (p, p) of one record's score sum, the Bartlett bandwidth used (lags, ≥ 1; the
-    weights are 1 − j/bandwidth for lags j < bandwidth) and the prewhitening matrix Φ
-    (p, p), or None where none was applied."""
+    """Ω (p, p) of one record's score sum and the Bartlett bandwidth used (lags, ≥ 1; the
+    weights are 1 − j/bandwidth for lags j < bandwidth)."""
 
     omega: np.ndarray
     bandwidth: float
-    prewhitening: np.ndarray | None
 
 
 def _autocovariance(v: np.ndarray, lag: int) -> np.ndarray:
@@ -77,43 +71,18 @@ def bartlett(v: np.ndarray, bandwidth: float) -> np.ndarray:
     return omega
 
 
-def hac_meat(scores: np.ndarray, *, prewhiten: bool = True,
-             bandwidth_columns: slice | None = None) -> LongRunVariance:
-    """Long-run variance Ω (p, p) of Σ_t g_t for one record's per-sample scores (T, p).
-
-    With ``prewhiten`` (Andrews–Monahan), a VAR(1) g_t = Φ g_{t−1} + v_t is fitted by least
-    squares (its eigenvalues capped at :data:`MAX_PREWHITEN_EIGENVALUE` in modulus), the
-    Bartlett estimate is taken of v and recoloured: Ω = (I − Φ)⁻¹ Ω_v (I − Φ)⁻ᵀ. The
-    bandwidth is :func:`andrews_bandwidth` of the scores themselves, columns
-    ``bandwidth_columns`` (default all; a fit passes its parameters', leaving out
-    initial-state columns whose scores live only at the record's start). That is longer
-    than Andrews–Monahan's choice, the plug-in of the prewhitened v, which misses the
-    staircase correlation of encoder quantisation (83–85 % coverage of the 95 % intervals
-    against 90–95 % so, in experiments/interval_coverage.py)."""
+def hac_meat(scores: np.ndarray, *, bandwidth_columns: slice | None = None
+             ) -> LongRunVariance:
+    """Long-run variance Ω (p, p) of Σ_t g_t for one record's per-sample scores (T, p): the
+    Bartlett estimate at the :func:`andrews_bandwidth` of columns ``bandwidth_columns``
+    (default all; a fit passes its parameters', leaving out initial-state columns whose
+    scores live only at the record's start). A fit passes :func:`whitened_scores`, which
+    leave the kernel little colour to estimate."""
     g = np.asarray(scores, dtype=float)
-    t, p = g.shape
     columns = slice(None) if bandwidth_columns is None else bandwidth_columns
-    phi = None
-    v = g
-    if prewhiten and t > 4 * p + 2:
-        x, y = g[:-1], g[1:]
-        gram = x.T @ x
-        active = np.diag(gram) > 0
-        phi = np.zeros((p, p))
-        if active.any():
-            sub = np.ix_(active, active)
-            phi[sub] = np.linalg.lstsq(x[:, active], y[:, active], rcond=None)[0].T
-        u, s, vt = np.linalg.svd(phi)
-        if s.size and s[0] > MAX_PREWHITEN_EIGENVALUE:
-            phi = (u * np.minimum(s, MAX_PREWHITEN_EIGENVALUE)) @ vt
-        v = y - x @ phi.T
     bandwidth = andrews_bandwidth(g[:, columns])
-    omega_v = bartlett(v, bandwidth)
-    if phi is None:
-        return LongRunVariance(omega_v, bandwidth, None)
-    recolour = np.linalg.inv(np.eye(p) - phi)
-    omega = recolour @ omega_v @ recolour.T
-    return LongRunVariance(0.5 * (omega + omega.T), bandwidth, phi)
+    omega = bartlett(g, bandwidth)
+    return LongRunVariance(0.5 * (omega + omega.T), bandwidth)
 
 
 def effective_samples(residual: np.ndarray) -> float:
@@ -129,3 +98,68 @@ def effective_samples(residual: np.ndarray) -> float:
     rho = float(e[1:] @ e[:-1]) / energy
     rho = min(max(rho, -0.999), 0.999)
     return float(min(max(n * (1 - rho) / (1 + rho), 1.0), n))
+
+
+MAX_AR_ORDER = 10
+"""The highest autoregression order :func:`ar_whitening` tries for a residual channel."""
+
+
+def ar_whitening(residual: np.ndarray, max_order: int = MAX_AR_ORDER) -> np.ndarray:
+    """The whitening filter a = [1, −a_1, …, −a_p] of an AR(p) model of ``residual`` (N,),
+    so that a(L) r is close to white: Yule–Walker estimates (stable by construction) for each
+    order up to ``max_order``, the order chosen by BIC. [1.0] for a constant or too short a
+    series."""
+    import scipy.linalg
+
+    e = np.asarray(residual, dtype=float)
+    e = e - e.mean()
+    n = e.size
+    top = int(min(max_order, max(n // 10, 0)))
+    spectrum = np.fft.rfft(e, 2 * n)
+    acov = np.fft.irfft(np.abs(spectrum) ** 2)[:top + 1] / n  # biased: keeps the model stable
+    if top < 1 or acov[0] <= 0:
+        return np.array([1.0])
+    best, best_bic = np.array([1.0]), n * math.log(acov[0])
+    for order in range(1, top + 1):
+        coefficients = scipy.linalg.solve_toeplitz(acov[:order], acov[1:order + 1])
+        innovation = acov[0] - coefficients @ acov[1:order + 1]
+        if innovation <= 0:
+            break
+        bic = n * math.log(innovation) + order * math.log(n)
+        if bic < best_bic:
+            best, best_bic = np.concatenate([[1.0], -coefficients]), bic
+    return best
+
+
+def whitened_scores(jacobians: list[np.ndarray], residuals: list[np.ndarray]) -> np.ndarray:
+    """One record's per-sample scores (N, p) after each channel's residual is whitened by its
+    own AR model (:func:`ar_whitening`), with the same sum Σ_t g_t.
+
+    ``jacobians[c]`` (N, p) and ``residuals[c]`` (N,) are channel c's rows. With the whitening
+    filter a_c the residual is r = a_c(L)⁻¹ w exactly (zero initial conditions), so
+    Σ_t J_tᵀ r_t = Σ_s J̃_sᵀ w_s, where J̃ = a_c(L)⁻ᵀ J is the Jacobian filtered backwards in
+    time (a banded triangular solve). The colour of the residuals moves, exactly, from the
+    kernel's window into J̃, and the innovations w left to the kernel are close to white.
+    This is prewhitening in the manner of Andrews and Monahan (1992), done on the residual
+    channels rather than on the score vector: an AR model per channel is estimated far more
+    accurately than a VAR(1) of all p scores, which is what keeps a log's intervals the same
+    when it is read at 1 ms or decimated to 2 ms."""
+    import scipy.linalg
+
+    total = None
+    for jac, r in zip(jacobians, residuals, strict=True):
+        r = np.asarray(r, dtype=float)
+        jac = np.asarray(jac, dtype=float)
+        a = ar_whitening(r)
+        w = np.convolve(r, a)[:r.size]
+        if a.size == 1:
+            filtered = jac
+        else:  # a(L)ᵀ is upper triangular with a_k on its k-th superdiagonal
+            order = a.size - 1
+            bands = np.zeros((order + 1, r.size))
+            for k in range(order + 1):
+                bands[order - k, k:] = a[k]
+            filtered = scipy.linalg.solve_banded((0, order), bands, jac)
+        part = filtered * w[:, None]
+        total = part if total is None else total + part
+    return total

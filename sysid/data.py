@@ -339,10 +339,16 @@ def crop(record: Experiment, start: float | None = None, stop: float | None = No
 
 
 def resample(record: Experiment, dt: float) -> Experiment:
-    """``record`` decimated to the sample interval ``dt`` [s], a whole multiple q of its own:
-    every signal low-pass filtered (a zero-phase FIR of scipy's ``decimate``, cut-off at
-    the new Nyquist frequency) before every q-th sample is kept, as MATLAB's ``idresamp``
-    filters input and outputs alike. ``metadata["resample"]`` records it."""
+    """``record`` decimated to the sample interval ``dt`` [s], a whole multiple q of its own.
+
+    The measured angles are low-pass filtered (a zero-phase FIR of scipy's ``decimate``,
+    cut-off at the new Nyquist frequency) before every q-th sample is kept. The voltage is
+    held between samples (zero-order hold), so each new sample is the mean of the q it
+    replaces: the held input then has the same integral over every new interval as the
+    applied one, and no delay. (Filtering the voltage as well, as MATLAB's ``idresamp``
+    does, shifts a held input by half an old sample and rounds its steps; on a 1 ms PRBS
+    log decimated to 2 ms that biased Ks and Kt by up to 3 standard deviations.)
+    ``metadata["resample"]`` records it."""
     import scipy.signal
 
     where = str(record.metadata.get("source", "record"))
@@ -361,11 +367,14 @@ def resample(record: Experiment, dt: float) -> Experiment:
     order = 20 * q  # scipy's default for the FIR
     filtered = {name: scipy.signal.decimate(np.asarray(getattr(record, name)), q, n=order,
                                             ftype="fir", zero_phase=True)[:len(keep)]
-                for name in ("u", "theta", "alpha")}
+                for name in ("theta", "alpha")}
+    u = np.asarray(record.u, dtype=float)
+    filtered["u"] = np.add.reduceat(u, keep) / np.diff(np.append(keep, record.n))
     metadata = {key: value[keep] if isinstance(value, np.ndarray) and value.shape == (record.n,)
                 else value for key, value in record.metadata.items()}
     metadata["resample"] = {"from_dt": record.dt, "to_dt": record.dt * q, "factor": q,
-                            "filter": f"zero-phase FIR, order {order}"}
+                            "filter": f"angles: zero-phase FIR, order {order}; voltage: mean "
+                                      f"over each interval"}
     t = np.asarray(record.t)[keep]
     return Experiment(t=t, **filtered, dt=float((t[-1] - t[0]) / (len(t) - 1)),
                       metadata=metadata)

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from .covariance import effective_samples, hac_meat
+from .covariance import effective_samples, hac_meat, whitened_scores
 from .metrics import WhitenessTest, fit_percent, whiteness
 from .params import PARAM_NAMES, Params
 from .simulate import simulate
@@ -158,7 +158,8 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     # Each (record, channel) block of residuals has its own noise level in normalised
     # units, so the white covariance is the sandwich A⁺ (Σ_g σ_g² J_gᵀ J_g) A⁺ with A = JᵀJ
     # over all rows (continuity included) and the meat over the data rows only; the HAC one
-    # replaces each record's meat by the long-run variance of its per-sample scores.
+    # replaces each record's meat by the long-run variance of its per-sample scores, taken
+    # after each channel's residual is whitened by an AR model (sysid.covariance).
     rn = np.asarray(r)
     n_channels = len(plant.measured)
     sizes = [seg.samples for seg in segs for _ in range(n_channels)]
@@ -183,7 +184,8 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
         rows = [slice(edges[k * n_channels + c], edges[k * n_channels + c + 1])
                 for c in range(n_channels)]
         if ci == "hac":
-            per_sample = sum(jac_kept[row] * rn[row, None] for row in rows)  # (N, p)
+            per_sample = whitened_scores([jac_kept[row] for row in rows],
+                                         [rn[row] for row in rows])  # (N, p)
             long_run = hac_meat(per_sample, bandwidth_columns=parameter_columns)
             meat += inflate * long_run.omega
             bandwidths.append(long_run.bandwidth)

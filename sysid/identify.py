@@ -25,7 +25,6 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from .bootstrap import BOOTSTRAP_SAMPLES, apply_bootstrap, bootstrap_draws
 from .covariance import CI_METHODS
@@ -131,9 +130,10 @@ def fit(
     - ``ci`` chooses the covariance behind ``std`` and ``ci95``: ``"white"`` (residuals
       white within each record and channel), ``"hac"`` (heteroscedasticity- and
       autocorrelation-consistent: Newey–West on the per-sample scores, Andrews' bandwidth,
-      Andrews–Monahan prewhitening; :mod:`sysid.covariance`) or ``"auto"`` (default: HAC
-      when the whiteness test of some record's channel rejects, else white). The result
-      says which it used and each channel's effective sample size. ``"bootstrap"``:
+      after whitening each residual channel by its own AR model; :mod:`sysid.covariance`)
+      or ``"auto"`` (default: HAC when the whiteness test of some record's channel
+      rejects, else white). The result says which it used and each channel's effective
+      sample size. ``"bootstrap"``:
       percentile intervals of ``bootstrap_samples`` moving-block resamples of the residuals,
       refitted from the estimate in batches (:mod:`sysid.bootstrap`; ``seed`` seeds the
       blocks).
@@ -312,6 +312,8 @@ def _warm_start(objective: _Objective, z, current: float, *, steps: int,
                 learning_rate: float, progress):
     """Adam on z (gradient Jᵀr) for ``steps`` steps, keeping the best point seen:
     (z, loss, residuals) there."""
+    import optax  # imported when first needed, as for the commands that do not fit
+
     optimiser = optax.adam(learning_rate)
     state = optimiser.init(z)
     best_z, best = z, current

@@ -12,7 +12,14 @@ import pytest
 import sysid
 from sysid.bootstrap import block_indices
 from sysid.cli import main
-from sysid.covariance import andrews_bandwidth, bartlett, effective_samples, hac_meat
+from sysid.covariance import (
+    andrews_bandwidth,
+    ar_whitening,
+    bartlett,
+    effective_samples,
+    hac_meat,
+    whitened_scores,
+)
 
 SCRIPT = Path(__file__).parents[1] / "experiments" / "interval_coverage.py"
 spec = importlib.util.spec_from_file_location("interval_coverage", SCRIPT)
@@ -33,17 +40,34 @@ def test_bartlett_equals_the_weighted_double_sum():
 
 @pytest.mark.parametrize("rho", [0.9, 0.98])
 def test_hac_long_run_variance_of_ar1_matches_theory(rho):
-    # the sum of T AR(1) samples with unit shocks has variance -> T / (1 - rho)^2
+    # Var(J' r) = J' S J exactly for AR(1) r with S_ij = sigma^2 rho^|i - j|
     rng = np.random.default_rng(1)
     t = 20000
-    x = coverage.ar1(rng, rho, 1 / np.sqrt(1 - rho ** 2), (2, t)).T  # unit shocks, 2 series
-    theory = t / (1 - rho) ** 2
-    prewhitened = hac_meat(x)
-    assert np.diag(prewhitened.omega) / theory == pytest.approx([1, 1], rel=0.25)
-    assert prewhitened.prewhitening is not None
+    r = coverage.ar1(rng, rho, 1.0, (1, t))[0]
+    time = np.arange(t) / t
+    jac = np.stack([np.ones(t), np.sin(2 * np.pi * 3 * time)], axis=1)
+    lags = np.arange(t)
+    exact = np.empty(2)
+    for i in range(2):  # J' S J by the autocovariance sum, O(t log t) through convolution
+        cross = np.correlate(jac[:, i], jac[:, i], mode="full")[t - 1:]
+        exact[i] = cross[0] + 2 * np.sum(cross[1:] * rho ** lags[1:])
+    scores = whitened_scores([jac], [r])
+    assert scores.sum(axis=0) == pytest.approx(jac.T @ r, rel=1e-9, abs=1e-9)  # same sum
+    assert np.diag(hac_meat(scores).omega) / exact == pytest.approx([1, 1], rel=0.2)
     # without the autocovariances the same series looks (1 + rho) / (1 - rho) times surer
-    lag0 = np.diag(x.T @ x)
-    assert lag0 / theory == pytest.approx([(1 - rho) / (1 + rho)] * 2, rel=0.3)
+    lag0 = np.diag((jac * r[:, None]).T @ (jac * r[:, None]))
+    assert lag0 / exact == pytest.approx([(1 - rho) / (1 + rho)] * 2, rel=0.3)
+
+
+def test_ar_whitening_finds_the_order_and_the_coefficients():
+    rng = np.random.default_rng(2)
+    shocks = rng.normal(size=20000)
+    x = np.zeros_like(shocks)
+    for k in range(2, x.size):  # AR(2): 1.5 x_{k-1} - 0.7 x_{k-2}
+        x[k] = 1.5 * x[k - 1] - 0.7 * x[k - 2] + shocks[k]
+    assert ar_whitening(x) == pytest.approx([1.0, -1.5, 0.7], abs=0.02)
+    assert ar_whitening(shocks).size <= 2  # white: order 0, or a negligible first lag
+    assert list(ar_whitening(np.ones(100))) == [1.0]
 
 
 def test_andrews_bandwidth_grows_with_the_autocorrelation():
@@ -82,6 +106,22 @@ def test_hac_intervals_cover_the_truth_under_ar1_noise_where_white_ones_do_not()
     for name in coverage.FREE:
         assert hits["auto"][name] >= 17, (name, hits)  # 95 % nominal: at least 85 %
         assert hits["white"][name] <= 12, (name, hits)  # the white sandwich is overconfident
+
+
+def test_a_log_decimated_to_2ms_keeps_its_estimates_and_its_intervals():
+    # Noise-free: the decimated log fits the truth back (filtering the held voltage as well
+    # as the angles, as before, biased Kt by 1.4 %).
+    quiet = sysid.data.resample(coverage.fine_log(3, 0.0, sigma=0.0), coverage.DT)
+    fitted = sysid.fit(quiet, coverage.START, free=coverage.FREE)
+    for name in coverage.FREE:
+        assert float(getattr(fitted.params, name)) == pytest.approx(
+            float(getattr(coverage.TRUTH, name)), rel=1e-3), name
+    # AR(1) noise of rho 0.95 per ms: the 1 ms log has twice the samples but no more
+    # information. HAC intervals (auto) agree; the white sandwich narrows by about sqrt(2).
+    auto = coverage.resampling_ratios(4, 0.95)
+    white = coverage.resampling_ratios(4, 0.95, ci="white")
+    assert np.all(np.abs(auto.mean(0) - 1) < 0.15), auto
+    assert np.all(white.mean(0) > 1.3), white
 
 
 def test_white_residuals_keep_the_white_intervals():

@@ -125,8 +125,9 @@ def test_crop_and_resample_are_applied_in_seconds_after_the_time_unit(tmp_path):
     # the 3 Hz tone passes; the 400 Hz one, which would alias to 100 Hz, is filtered out
     np.testing.assert_allclose(record.theta[inner], np.sin(2 * np.pi * 3.0 * kept)[inner],
                                atol=2e-3)
-    np.testing.assert_allclose(record.u[inner], np.cos(2 * np.pi * 3.0 * kept)[inner],
-                               atol=2e-3)
+    # the held voltage is the mean over each new interval: its timing is kept exactly
+    held = np.cos(2 * np.pi * 3.0 * t[500:3500])
+    np.testing.assert_allclose(record.u, 0.5 * (held[0::2] + held[1::2]), atol=1e-6)  # 6 digits
     provenance = record.provenance()
     assert provenance["crop"] == [0.5, 3.5] and provenance["time_unit"] == "ms"
     assert provenance["resample"]["factor"] == 2 and provenance["dt"] == pytest.approx(0.002)
