@@ -14,9 +14,6 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
-import scipy.optimize
-import scipy.signal
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -376,6 +373,8 @@ def zeros(system: Params | LinearModel, *, gravity: bool = True,
         raise ArgumentError("zeros needs an unbatched system", argument="system")
     scale = max(1.0, float(np.max(np.abs(np.linalg.eigvals(A)))))
     result = {}
+    import scipy.signal
+
     for name, c, d in zip(names, C, D, strict=True):
         num, _ = scipy.signal.ss2tf(A, B, c[None, :], d[None, :])
         num = num[0]
@@ -430,6 +429,8 @@ def resonances(
     A, B = np.asarray(lin.A, float), np.asarray(lin.B, float)
     C, D = np.asarray(lin.C, float), np.asarray(lin.D, float)
     eye = np.eye(A.shape[0])
+
+    import scipy.optimize
 
     def gain(freq: float, row: int) -> float:
         x = np.linalg.solve(2j * np.pi * freq * eye - A, B)
@@ -550,6 +551,8 @@ def empirical_frequency_response(
     noverlap = int(overlap * nperseg)
     options = dict(fs=1.0 / dt, window=window, nperseg=nperseg, noverlap=noverlap,
                    detrend=detrend)
+    import scipy.signal
+
     f, s_uu = scipy.signal.welch(u, **options)
     _, s_uy = scipy.signal.csd(u[None, :], ys, **options)
     _, s_yy = scipy.signal.welch(ys, **options)

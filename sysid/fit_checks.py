@@ -86,6 +86,22 @@ class DeflectionSign(NamedTuple):
     reversed: bool
 
 
+def _hub_held_response(theta: np.ndarray, omega: float, dt: float) -> np.ndarray:
+    """−s²/(s² + 0.2ω s + ω²) applied to ``theta`` (N,) sampled every ``dt`` [s], by the
+    bilinear (Tustin) transform from rest: the denominator's recursion is one banded
+    triangular solve (scipy.signal, which would do the same, costs a second to import)."""
+    import scipy.linalg
+
+    k2, c = (2.0 / dt) ** 2, 0.2 * omega * 2.0 / dt
+    numerator = np.array([-k2, 2 * k2, -k2])
+    denominator = np.array([k2 + c + omega**2, 2 * omega**2 - 2 * k2, k2 - c + omega**2])
+    driven = np.convolve(theta, numerator)[:theta.size]
+    bands = np.zeros((3, theta.size))
+    for lag in range(3):  # row `lag` of the lower-banded form holds the lag-th subdiagonal
+        bands[lag, :theta.size - lag] = denominator[lag]
+    return scipy.linalg.solve_banded((2, 0), bands, driven)
+
+
 def deflection_sign(record: Any, params: Params) -> DeflectionSign:
     """Whether ``record``'s deflection α has the plant's sign, from the hub angle alone.
 
@@ -97,8 +113,6 @@ def deflection_sign(record: Any, params: Params) -> DeflectionSign:
     reversed (a gauge or tip sensor wired the other way: read it with a negative scale).
     Measured on the real logs: +0.93 for the SRV02 link, +0.79 and −0.89 for the two ASEN
     stations (whose α signs differ), +0.82 … +0.93 on the shipped synthetic logs."""
-    import scipy.signal
-
     theta = np.asarray(record.theta, float)
     alpha = np.asarray(record.alpha, float)
     dt = float(record.dt)
@@ -111,8 +125,7 @@ def deflection_sign(record: Any, params: Params) -> DeflectionSign:
         omega = hub_held * float(factor)
         if not omega < 0.5 * nyquist:
             continue
-        b, a = scipy.signal.bilinear([-1.0, 0.0, 0.0], [1.0, 0.2 * omega, omega**2], fs=1 / dt)
-        predicted = scipy.signal.lfilter(b, a, theta - theta[0])
+        predicted = _hub_held_response(theta - theta[0], omega, dt)
         spread = float(np.std(predicted) * np.std(centred))
         if spread <= 0:
             continue

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from .data import crop
 from .errors import ArgumentError
@@ -142,7 +142,7 @@ def fold_check(records, result, *, folds: int, refit: Callable, compare: Callabl
         covariances.append(correlation * np.outer(std, std))
         vectors.append(np.array([float(getattr(f.params, name)) for name in tested]))
     statistic, dof = _wald(vectors, covariances) if tested else (0.0, 0)
-    p_value = float(scipy.stats.chi2.sf(statistic, dof)) if dof else 1.0
+    p_value = float(scipy.special.chdtrc(dof, statistic)) if dof else 1.0
     if not math.isfinite(statistic):
         p_value = 0.0
     return Folds(

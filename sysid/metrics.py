@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
+import scipy.special
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -72,8 +72,8 @@ def whiteness(residual: ArrayLike, *, lags: int = 25, alpha: float = 0.01) -> Wh
         raise ValueError("residual is constant: whiteness is undefined")
     r = np.array([float(e[: n - k] @ e[k:]) / energy for k in range(lags + 1)])
     q = n * (n + 2) * float(np.sum(r[1:] ** 2 / (n - np.arange(1, lags + 1))))
-    p = float(scipy.stats.chi2.sf(q, lags))
-    bound = float(scipy.stats.norm.ppf(1 - alpha / 2)) / math.sqrt(n)
+    p = float(scipy.special.chdtrc(lags, q))  # chi2(lags).sf(q)
+    bound = float(scipy.special.ndtri(1 - alpha / 2)) / math.sqrt(n)
     return WhitenessTest(
         autocorrelation=r, bound=bound, fraction_outside=float(np.mean(np.abs(r[1:]) > bound)),
         statistic=q, p_value=p, white=p >= alpha,

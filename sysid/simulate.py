@@ -22,7 +22,6 @@ from __future__ import annotations
 import functools
 import math
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -201,6 +200,8 @@ def _ode(
     def rates(y, u_k):
         return jnp.stack(jnp.broadcast_arrays(*plant.rates(
             coefficients, y, u_k, coulomb_smoothing=coulomb_smoothing)))
+
+    import diffrax
 
     adjoint = (diffrax.ForwardMode() if autodiff == "forward"
                else diffrax.RecursiveCheckpointAdjoint(checkpoints=4))

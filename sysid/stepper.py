@@ -14,17 +14,26 @@ the batch meets the tolerances on its own.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import diffrax
 import jax
 import jax.numpy as jnp
 from jax import Array
 
+if TYPE_CHECKING:
+    import diffrax
+
 Rates = Callable[[Array, Array], Array]
 """``rates(y, u)``: the time derivative (n, B) of the state y (n, B) under the input u."""
 
-_TABLEAU = diffrax.Tsit5.tableau
+
+@functools.cache
+def _tableau():
+    import diffrax  # imported when first needed: it takes a good part of `import sysid`
+
+    return diffrax.Tsit5.tableau
 
 
 def worst_rms(error: Array) -> Array:
@@ -43,11 +52,12 @@ def tsit5_step(rates: Rates, y: Array, u: Array, h, *, rtol: float, atol: float
     its error ratio (the worst trajectory's RMS of error/(atol + rtol·|y|), ≤ 1 meets the
     tolerances; NaN where a state went non-finite). The ratio carries no gradient: it is a
     test, not an output."""
+    tableau = _tableau()
     ks = [rates(y, u)]
-    for row in _TABLEAU.a_lower:
+    for row in tableau.a_lower:
         ks.append(rates(_combine(y, h, row, ks), u))
-    y1 = _combine(y, h, _TABLEAU.b_sol, ks)
-    y_error = _combine(jnp.zeros_like(y), h, _TABLEAU.b_error, ks)
+    y1 = _combine(y, h, tableau.b_sol, ks)
+    y_error = _combine(jnp.zeros_like(y), h, tableau.b_error, ks)
     scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y1))
     return y1, jax.lax.stop_gradient(worst_rms(y_error / scale))
 
@@ -57,6 +67,8 @@ def adaptive_step(rates: Rates, y: Array, u: Array, dt, *, rtol: float, atol: fl
                   ) -> tuple[Array, Array]:
     """The state after one sample of ``dt`` [s] from ``y`` (n, B) under ``u`` by an adaptive
     Tsit5 ``diffeqsolve``, and whether the solver failed (bool)."""
+    import diffrax
+
     term = diffrax.ODETerm(lambda t, state, args: rates(state, args))
     controller = diffrax.PIDController(rtol=rtol, atol=atol, norm=worst_rms)
     options = {} if adjoint is None else {"adjoint": adjoint}

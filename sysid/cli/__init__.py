@@ -21,6 +21,7 @@ The promises every command keeps:
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import sys
@@ -31,6 +32,7 @@ import numpy as np
 import sysid
 
 from . import analyze, compare, demo, fit, params, select, shape, simulate, tune
+from ._cache import enable_compilation_cache
 from ._common import (
     CommandError,
     Parser,
@@ -57,14 +59,21 @@ def build_parser() -> Parser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in _COMMANDS:
         command.register(commands)
+    cache_help = ("do not use the persistent compilation cache (also SYSID_NO_CACHE=1); "
+                  "the cache makes a repeated command skip compiling")
+    parser.add_argument("--no-cache", action="store_true", help=cache_help)
+    for command in commands.choices.values():  # also accepted after the command's name
+        command.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
+                             help=cache_help)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``sysid`` command with ``argv`` (default ``sys.argv[1:]``); returns the status.
 
-    Called without ``argv`` (the console script), an interrupted command exits at once after
-    its one line, skipping an interpreter shutdown that may race JAX's threads.
+    Called without ``argv`` (the console script), the process exits as soon as the command
+    is done (after its last line, or after an interrupted command's one line), skipping an
+    interpreter shutdown that may race JAX's threads and costs about 0.2 s.
     """
     jax.config.update("jax_enable_x64", True)
     parser = build_parser()
@@ -80,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except SystemExit as done:  # --help and --version print and exit
         return done.code if isinstance(done.code, int) else 0
+    enable_compilation_cache(disabled=args.no_cache)
     status = _run(args)
-    if status in INTERRUPTED.values() and not argv_given:
+    if not argv_given:  # every output is committed by now; skip JAX's interpreter teardown
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)

@@ -99,6 +99,21 @@ RUN = Run()
 """The current command's run (replaced by each ``main`` call)."""
 
 
+def preload_plotting() -> None:
+    """Import matplotlib (through :mod:`sysid.plots`) in a background thread, for a command
+    that will draw a figure at its end: the half second of the import then overlaps the
+    command's own work instead of following it."""
+    import threading
+
+    def load():
+        try:
+            from .. import plots  # noqa: F401
+        except Exception:  # noqa: BLE001  (the command's own import will report it)
+            pass
+
+    threading.Thread(target=load, name="sysid-preload-plots", daemon=True).start()
+
+
 def new_run() -> Run:
     global RUN
     RUN = Run()

@@ -28,6 +28,7 @@ from ._common import (
     max_samples,
     parameters,
     plan_folder,
+    preload_plotting,
     read_logs,
     warn_reversed_deflections,
 )
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if unknown or not free:
         raise CommandError(f"--free {args.free!r}: unknown parameter {unknown[0]!r}"
                            if unknown else "--free: name at least one parameter")
+    preload_plotting()
     records = read_logs(args.data, args, flag="DATA")
     checks = read_logs(args.validate, args, flag="--validate")
     sources = [str(r.metadata.get("source", text)) for r, text in

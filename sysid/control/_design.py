@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 from jax.typing import ArrayLike
 
 from ..errors import ArgumentError, ParamsError, WorkLimitError
@@ -89,6 +88,7 @@ def place(params: Params, poles: ArrayLike, *, dt: float | None = None,
         ad, bd = discretize(params, dt, plant=plant)
         a, b = np.asarray(ad, float), np.asarray(bd, float)[:, None]
         poles = np.exp(poles * dt)
+    import scipy.signal
     return scipy.signal.place_poles(a, b, poles).gain_matrix[0]
 
 

@@ -11,7 +11,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -275,6 +274,8 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
     lower = 0.0
     target = 0.9 * upper if upper is not None else 0.5 * horizon
     candidate = z
+    import scipy.optimize
+
     for _ in range(max_rounds):
         res = scipy.optimize.minimize(objective, z if best_z is None else best_z,
                                       args=(target,), jac=True, method="L-BFGS-B",

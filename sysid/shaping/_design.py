@@ -11,7 +11,6 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 from jax.typing import ArrayLike
 
 from ..errors import ArgumentError
@@ -141,6 +140,8 @@ def _exchange(bands: _Bands, a0, t0, *, t_unit: float, mode: str, vtol: float | 
     x = np.concatenate([a0, tau0 if not fixed_times else np.zeros(0)])
     if mode == "minimax":
         x = np.append(x, np.max(values(np.append(x, 0.0))) * 1.01 + 1e-12)
+    import scipy.optimize
+
     iterations, converged, message = 0, False, ""
     rounds = 0
     for _ in range(max_rounds):

@@ -9,7 +9,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 from jax.typing import ArrayLike
 
 from ..errors import ArgumentError
@@ -83,6 +82,8 @@ def _edge(shaper, wn, zeta, threshold, side: int) -> float:
 
         def f(x):
             return float(_curve(shaper, np.array([x * wn]), zeta)[0]) - threshold
+
+        import scipy.optimize
 
         a, b = sorted((float(lo_r), float(hi_r)))
         return float(scipy.optimize.brentq(f, a, b, xtol=1e-14, rtol=1e-13))
