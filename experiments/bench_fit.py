@@ -5,6 +5,8 @@ same model for every tool (the linear flexible joint, free Ks, Jl, Km, Kt in log
 initial state), the same start (×0.7, ×1.5, ×1.3, ×0.8 of the truth):
 
 - ``sysid.fit`` (exact ZOH model, and the nonlinear ODE model), compile time apart;
+- scipy ``least_squares(method="lm")`` over an exact-ZOH simulation in numpy (``expm``
+  and a loop): the strongest fit a user writes by hand;
 - scipy ``least_squares`` (trust-region reflective, finite-difference Jacobian with a
   1e-6 relative step, tolerances 1e-12) over
   ``solve_ivp`` (RK45, ``max_step`` = dt so no input switch is skipped);
@@ -13,11 +15,12 @@ initial state), the same start (×0.7, ×1.5, ×1.3, ×0.8 of the truth):
   ``pip install jax-sysid`` and this package), timed inside that process in the same run.
 
 Each tool's wall time to its own convergence and final worst parameter error are reported,
-and the speed ratio to sysid. Then the robustness of sysid.fit: the fraction of random starts
-(log-uniform ×0.5 … ×2 per parameter) that reach ≤ 1 % error, and a Monte Carlo of the 95 %
-interval coverage over seeded noisy datasets.
+and the speed ratio to sysid. Then the robustness: the fraction of random starts (log-uniform
+×0.5 … ×2 per parameter) that reach ≤ 1 % error, a Monte Carlo of the 95 % interval coverage
+over seeded noisy datasets (both fitted in one ``sysid.fit_batch``), and the batch against a
+Python loop of warm single fits of the same datasets.
 
-    python experiments/bench_fit.py [--quick] [--jax-sysid-python PATH] [--json FILE]
+    python experiments/bench_fit.py [--quick] [--samples N] [--jax-sysid-python PATH] [--json FILE]
 """
 
 from __future__ import annotations
@@ -71,15 +74,15 @@ def start_params(truth, factors=START):
                                                                             strict=True)})
 
 
-def bench_sysid(truth, record, method: str) -> dict:
+def bench_sysid(truth, record, method: str, **options) -> dict:
     start = start_params(truth)
     first = time.perf_counter()
-    sysid.fit(record, start, method=method)
+    sysid.fit(record, start, method=method, **options)
     first = time.perf_counter() - first
     runs = []
-    for _ in range(3):
+    for _ in range(5):
         t0 = time.perf_counter()
-        result = sysid.fit(record, start, method=method)
+        result = sysid.fit(record, start, method=method, **options)
         runs.append(time.perf_counter() - t0)
     values = {n: float(getattr(result.params, n)) for n in FREE}
     return {"seconds": min(runs), "compile_seconds": first - min(runs),
@@ -119,6 +122,42 @@ def bench_scipy(truth, record) -> dict:
                              xtol=1e-12, gtol=1e-12)
     seconds = time.perf_counter() - t0
     values = {name: math.exp(v) for name, v in zip(FREE, solution.x[:4], strict=True)}
+    return {"seconds": seconds, "compile_seconds": 0.0, "error": worst_error(values, truth),
+            "iterations": int(solution.nfev)}
+
+
+def bench_scipy_lm(truth, record) -> dict:
+    """scipy ``least_squares(method="lm")`` (MINPACK, forward-difference Jacobian) over an
+    exact-ZOH simulation written in numpy: the discretisation by one ``expm`` per call and a
+    plain loop over the samples. The log starts at rest, so the initial state is held at 0."""
+    from scipy.linalg import expm
+    from scipy.optimize import least_squares
+
+    y = np.stack([record.theta, record.alpha])
+    scale = y.std(axis=1, keepdims=True)
+    u = np.asarray(record.u, dtype=float)
+
+    def residuals(z):
+        params = truth.replace(**{name: math.exp(v) for name, v in zip(FREE, z, strict=True)})
+        model = sysid.linear_model(params)
+        a, b = np.asarray(model.A), np.asarray(model.B).reshape(-1, 1)
+        block = np.zeros((5, 5))
+        block[:4, :4], block[:4, 4:] = a * DT, b * DT
+        phi = expm(block)
+        ad, drive = phi[:4, :4], np.outer(u, phi[:4, 4])
+        x = np.zeros(4)
+        angles = np.empty((u.size, 2))
+        for k in range(u.size):
+            angles[k] = x[:2]
+            x = ad @ x + drive[k]
+        return ((angles.T - y) / scale).ravel()
+
+    start = start_params(truth)
+    z0 = np.log([float(getattr(start, n)) for n in FREE])
+    t0 = time.perf_counter()
+    solution = least_squares(residuals, z0, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    seconds = time.perf_counter() - t0
+    values = {name: math.exp(v) for name, v in zip(FREE, solution.x, strict=True)}
     return {"seconds": seconds, "compile_seconds": 0.0, "error": worst_error(values, truth),
             "iterations": int(solution.nfev)}
 
@@ -179,34 +218,52 @@ def bench_jax_sysid(python: str, record) -> dict | None:
 
 
 def random_starts(truth, record, count: int, seed: int = 1) -> dict:
+    """The fraction of ``count`` log-uniform ×0.5 … ×2 starts that ``sysid.fit_batch`` (all
+    starts at once, Levenberg–Marquardt from each) brings to ≤ 1 % error."""
     rng = np.random.default_rng(seed)
     factors = np.exp(rng.uniform(math.log(0.5), math.log(2.0), (count, len(FREE))))
-    good, seconds = 0, []
-    for row in factors:
-        t0 = time.perf_counter()
-        try:
-            result = sysid.fit(record, start_params(truth, row))
-            values = {n: float(getattr(result.params, n)) for n in FREE}
-            good += worst_error(values, truth) <= 0.01
-        except sysid.FitError:
-            pass
-        seconds.append(time.perf_counter() - t0)
-    return {"starts": count, "converged_fraction": good / count,
-            "median_seconds": float(np.median(seconds))}
+    starts = [start_params(truth, row) for row in factors]
+    t0 = time.perf_counter()
+    batch = sysid.fit_batch(record, starts, free=FREE)
+    seconds = time.perf_counter() - t0
+    errors = np.max(np.abs(batch.values / np.array([float(getattr(truth, n)) for n in FREE])
+                           - 1), axis=1)
+    return {"starts": count, "converged_fraction": float(np.mean(batch.ok & (errors <= 0.01))),
+            "seconds": seconds}
 
 
 def coverage(samples: int, count: int) -> dict:
+    """Coverage of the 95 % intervals over ``count`` seeded datasets, all fitted in one
+    ``sysid.fit_batch``."""
     truth = sysid.load_params("quanser2010")
-    covered = {name: 0 for name in FREE}
-    for seed in range(count):
-        _, record = dataset(samples, noise=1e-3, seed=1000 + seed, quantize=False)
-        result = sysid.fit(record, start_params(truth, (0.8, 1.2, 1.0, 1.0)),
-                           warm_start_steps=0)
-        for name in FREE:
-            low, high = result.ci95[name]
-            covered[name] += low <= float(getattr(truth, name)) <= high
+    records = [dataset(samples, noise=1e-3, seed=1000 + seed, quantize=False)[1]
+               for seed in range(count)]
+    batch = sysid.fit_batch(records, start_params(truth, (0.8, 1.2, 1.0, 1.0)), free=FREE)
+    true = np.array([float(getattr(truth, n)) for n in FREE])
+    inside = (batch.ci95[:, :, 0] <= true) & (true <= batch.ci95[:, :, 1])
     return {"datasets": count, "noise_rad": 1e-3,
-            "coverage": {name: hits / count for name, hits in covered.items()}}
+            "coverage": {name: float(inside[:, i].mean()) for i, name in enumerate(FREE)}}
+
+
+def batch_speed(samples: int, count: int) -> dict:
+    """``count`` datasets fitted by one ``sysid.fit_batch`` against a Python loop of warm
+    single fits (defaults, and without the Adam warm start as the batch does), same run."""
+    truth = sysid.load_params("quanser2010")
+    records = [dataset(samples, noise=1e-3, seed=2000 + seed, quantize=False)[1]
+               for seed in range(count)]
+    start = start_params(truth, (0.8, 1.2, 1.0, 1.0))
+    sysid.fit_batch(records, start, free=FREE)  # compile
+    t0 = time.perf_counter()
+    sysid.fit_batch(records, start, free=FREE)
+    batch = time.perf_counter() - t0
+    loops = {}
+    for label, options in (("default", {}), ("no Adam warm start", {"warm_start_steps": 0})):
+        sysid.fit(records[0], start, free=FREE, **options)  # compile
+        t0 = time.perf_counter()
+        for record in records:
+            sysid.fit(record, start, free=FREE, **options)
+        loops[label] = time.perf_counter() - t0
+    return {"datasets": count, "batch_seconds": batch, "loop_seconds": loops}
 
 
 def main() -> int:
@@ -215,6 +272,7 @@ def main() -> int:
     parser.add_argument("--jax-sysid-python", metavar="PATH",
                         help="interpreter of a venv with jax-sysid and sysid installed")
     parser.add_argument("--jax-sysid-worker", metavar="NPZ", help=argparse.SUPPRESS)
+    parser.add_argument("--samples", type=int, help="record length (default 4000; --quick 1000)")
     parser.add_argument("--starts", type=int, default=100, help="random starts (default 100)")
     parser.add_argument("--monte-carlo", type=int, default=200,
                         help="datasets for the coverage check (default 200)")
@@ -223,14 +281,17 @@ def main() -> int:
     if args.jax_sysid_worker:
         jax_sysid_worker(args.jax_sysid_worker)
         return 0
-    samples = 1000 if args.quick else 2000
+    samples = args.samples or (1000 if args.quick else 4000)
     starts = 10 if args.quick else args.starts
     datasets = 20 if args.quick else args.monte_carlo
     truth, record = dataset(samples)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
           f"record {samples} samples at {DT * 1e3:g} ms")
     rows = {"sysid zoh": bench_sysid(truth, record, "zoh"),
+            "sysid zoh, no Adam warm start": bench_sysid(truth, record, "zoh",
+                                                         warm_start_steps=0),
             "sysid ode": bench_sysid(truth, record, "ode"),
+            "scipy least_squares (lm) + numpy ZOH": bench_scipy_lm(truth, record),
             "scipy least_squares + solve_ivp": bench_scipy(truth, record)}
     if args.jax_sysid_python:
         outcome = bench_jax_sysid(args.jax_sysid_python, record)
@@ -245,13 +306,20 @@ def main() -> int:
               f"{100 * row['error']:11.4f}% {row['seconds'] / base:8.1f}")
     robust = random_starts(truth, record, starts)
     print(f"random starts ×0.5…×2: {100 * robust['converged_fraction']:.0f} % of "
-          f"{robust['starts']} reach ≤ 1 % error (median {robust['median_seconds']:.2f} s each)")
+          f"{robust['starts']} reach ≤ 1 % error (all in one fit_batch, its compile "
+          f"included: {robust['seconds']:.2f} s)")
+    speed = batch_speed(samples, datasets)
+    print(f"{speed['datasets']} datasets in one fit_batch: {speed['batch_seconds']:.2f} s; a loop "
+          "of warm sysid.fit: " + ", ".join(
+              f"{label} {sec:.2f} s ({sec / speed['batch_seconds']:.1f}×)"
+              for label, sec in speed["loop_seconds"].items()))
     cover = coverage(samples, datasets)
     print(f"95 % interval coverage over {cover['datasets']} datasets (noise 1e-3 rad): "
           + ", ".join(f"{n} {100 * v:.1f} %" for n, v in cover["coverage"].items()))
     if args.json:
         args.json.write_text(json.dumps({"samples": samples, "tools": rows,
-                                         "random_starts": robust, "coverage": cover},
+                                         "random_starts": robust, "coverage": cover,
+                                         "batch": speed},
                                         indent=2) + "\n")
     return 0
 

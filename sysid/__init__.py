@@ -30,6 +30,8 @@ from .analysis import step_metrics as step_metrics
 from .analysis import step_response as step_response
 from .analysis import to_control as to_control
 from .analysis import zeros as zeros
+from .batch import BatchFitResult as BatchFitResult
+from .batch import fit_batch as fit_batch
 from .control import ClosedLoop as ClosedLoop
 from .control import LoopMetrics as LoopMetrics
 from .control import TuneResult as TuneResult

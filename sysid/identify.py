@@ -23,6 +23,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -311,26 +312,52 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
 def _warm_start(objective: _Objective, z, current: float, *, steps: int,
                 learning_rate: float, progress):
     """Adam on z (gradient Jᵀr) for ``steps`` steps, keeping the best point seen:
-    (z, loss, residuals) there."""
+    (z, loss, residuals) there.
+
+    The steps are queued without waiting for each one's loss (JAX dispatches
+    asynchronously); the losses are read once at the end, and the steps after the first
+    that failed to simulate are discarded."""
     import optax  # imported when first needed, as for the commands that do not fit
 
-    optimiser = optax.adam(learning_rate)
-    state = optimiser.init(z)
-    best_z, best = z, current
-    trial = z
-    for step_index in range(steps):
+    trial = jnp.asarray(z)
+    state = optax.adam(learning_rate).init(trial)
+    rate = jnp.asarray(float(learning_rate))
+    lower, upper = jnp.asarray(objective.z_lower), jnp.asarray(objective.z_upper)
+    trials, values, oks = [], [], []
+    for _ in range(steps):
         jac, (r_trial, ok) = objective.linearize(trial)
-        value = 0.5 * float(r_trial @ r_trial)
-        if not (bool(ok) and math.isfinite(value)):
-            break
-        if value < best:
-            best_z, best = trial, value
-        if progress is not None:
-            progress(Progress("fit", "adam", step_index + 1, value))
-        updates, state = optimiser.update(jac.T @ r_trial, state)
-        trial = objective.project(optax.apply_updates(trial, updates))
+        next_trial, state, value = _adam_step(rate, jac, r_trial, state, trial, lower, upper)
+        trials.append(trial)
+        values.append(value)
+        oks.append(ok)
+        trial = next_trial
+    best_z, best = z, current
+    if steps:
+        values = np.asarray(jnp.stack(values))
+        usable = np.asarray(jnp.stack(oks)) & np.isfinite(values)
+        for step_index in range(steps):
+            if not usable[step_index]:
+                break
+            if values[step_index] < best:
+                best_z, best = trials[step_index], float(values[step_index])
+            if progress is not None:
+                progress(Progress("fit", "adam", step_index + 1, float(values[step_index])))
     current, r = objective.cost(best_z)
-    return best_z, current, r
+    return np.asarray(best_z), current, r
+
+
+@jax.jit
+def _adam_step(learning_rate, jac, r, state, z, lower, upper):
+    """One optax Adam update of z from the gradient Jᵀr, the parameter coordinates clipped
+    into their bounds (the first ``lower.size`` entries), and ½‖r‖² at z: one compiled call
+    per step instead of the update's dozen small array operations."""
+    import optax
+
+    updates, state = optax.adam(learning_rate).update(jac.T @ r, state)
+    moved = z + updates
+    n_free = lower.shape[0]
+    moved = moved.at[:n_free].set(jnp.clip(moved[:n_free], lower, upper))
+    return moved, state, 0.5 * (r @ r)
 
 
 CHI2_GAIN = 0.01
