@@ -1,0 +1,231 @@
+"""``sysid certify``: a design's metrics over N drawn plants (sysid.certify), on every device
+of this process and, with the multi-controller flags, over processes and hosts."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import jax
+import numpy as np
+
+import sysid
+
+from .. import certify as cert
+from .._checks import parse_json
+from ._common import (
+    CommandError,
+    add_output_options,
+    add_params_arguments,
+    add_plant_argument,
+    check_positive,
+    commit_files,
+    json_and_plot_paths,
+    json_writer,
+    max_samples,
+    parameters,
+)
+
+LIMIT_FLAGS = {"max_settling": "tip_settling_s", "max_overshoot_pct": "tip_overshoot_pct",
+               "max_alpha_deg": "max_alpha_deg", "max_voltage": "max_voltage",
+               "max_vibration_pct": "residual_vibration_pct"}
+
+
+def register(commands) -> None:
+    cmd = commands.add_parser(
+        "certify", help="a design's metrics over N plants drawn from a fit or from ranges",
+        description="Draw N plants about --params (or a fit's estimate) from --vary ranges "
+        "or from the fit's covariance (--fit result.json), run a design on each: the "
+        "sampled, saturated closed loop of a sysid tune JSON (--tune) or the residual "
+        "vibration of a sysid shape JSON (--shaper) at each plant's arm mode, and report "
+        "the worst case, quantiles, the fraction meeting the --max-* specification and "
+        "the worst plants. The plants are shared over all devices; with --coordinator, "
+        "--num-processes and --process-id (or --cluster, for an environment JAX detects, "
+        "e.g. SLURM) over processes and hosts too, process 0 reporting.")
+    cmd.set_defaults(handler=run, prog=cmd.prog)
+    design = cmd.add_mutually_exclusive_group(required=True)
+    design.add_argument("--tune", metavar="FILE.json", help="a sysid tune --json design")
+    design.add_argument("--shaper", metavar="FILE.json", help="a sysid shape --json shaper")
+    add_params_arguments(cmd, required=False, what="the nominal parameters (not with --fit)")
+    add_plant_argument(cmd)
+    draws = cmd.add_mutually_exclusive_group(required=True)
+    draws.add_argument("--vary", metavar="NAME=LOW:HIGH[,…]",
+                       help="draw each named parameter between LOW and HIGH times its "
+                       "nominal value (log-uniform), e.g. Ks=0.8:1.2,Jl=0.8:1.2")
+    draws.add_argument("--fit", metavar="RESULT.json",
+                       help="draw log-normally from a sysid fit result.json (its estimates, "
+                       "standard deviations and correlation)")
+    cmd.add_argument("--n", type=int, default=1000, metavar="N", help="plants (default 1000)")
+    cmd.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    cmd.add_argument("--horizon", type=float, default=1.5, metavar="S",
+                     help="--tune: seconds of closed loop per plant (default 1.5)")
+    for flag, metric in LIMIT_FLAGS.items():
+        cmd.add_argument("--" + flag.replace("_", "-"), type=float, dest=flag, metavar="X",
+                         help=f"specification: {metric} at most X")
+    cmd.add_argument("--worst", type=int, default=10, metavar="K",
+                     help="list the K plants furthest past the specification (default 10)")
+    cmd.add_argument("--json", metavar="FILE.json", help="write the certificate as JSON")
+    cmd.add_argument("--coordinator", metavar="HOST:PORT",
+                     help="the multi-controller coordinator (process 0's address)")
+    cmd.add_argument("--num-processes", type=int, metavar="P")
+    cmd.add_argument("--process-id", type=int, metavar="I")
+    cmd.add_argument("--cluster", action="store_true",
+                     help="join the processes JAX finds in the environment (SLURM, Open MPI)")
+    add_output_options(cmd)
+    cmd.set_defaults(plot=None)
+
+
+def _read_json(path: str, flag: str) -> dict:
+    try:
+        with open(path, encoding="utf-8") as handle:
+            text = handle.read(1 << 24)
+    except OSError as err:
+        raise CommandError(f"{flag} {path}: cannot read it ({err.strerror})") from None
+    except UnicodeDecodeError:
+        raise CommandError(f"{flag} {path}: not UTF-8 text") from None
+    document = parse_json(text, where=f"{flag} {path}", error=sysid.ArgumentError,
+                          argument=flag, expected="a JSON object")
+    if not isinstance(document, dict):
+        raise CommandError(f"{flag} {path}: not a JSON object")
+    return document
+
+
+def _vary(text: str, nominal: sysid.Params) -> dict[str, tuple[float, float]]:
+    ranges = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, _, span = item.partition("=")
+        low, _, high = span.partition(":")
+        try:
+            factors = float(low), float(high)
+        except ValueError:
+            raise CommandError(f"--vary {item!r}: write NAME=LOW:HIGH with numbers (factors "
+                               "of the nominal value)") from None
+        if name not in sysid.PARAM_NAMES or getattr(nominal, name, None) is None:
+            raise CommandError(f"--vary {item!r}: no parameter {name!r}")
+        if not (0 < factors[0] < factors[1] and math.isfinite(factors[1])):
+            raise CommandError(f"--vary {item!r}: need 0 < LOW < HIGH")
+        value = float(getattr(nominal, name))
+        if value <= 0:
+            raise CommandError(f"--vary {item!r}: {name} is {value:g}; factors need a "
+                               "positive nominal value")
+        ranges[name] = (factors[0] * value, factors[1] * value)
+    if not ranges:
+        raise CommandError("--vary: name at least one parameter")
+    return ranges
+
+
+def _from_fit(path: str, nominal: sysid.Params | None):
+    document = _read_json(path, "--fit")
+    try:
+        entries = document["params"]
+        free = [name for name, e in entries.items() if e.get("free") and e.get("std")]
+        values = {name: float(e["value"]) for name, e in entries.items()
+                  if name in sysid.PARAM_NAMES and name != "delay" and e.get("value") is not None}
+        correlation = np.asarray(document["correlation"], dtype=float)
+        ordered = [name for name, e in entries.items() if e.get("free")]
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise CommandError(f"--fit {path}: not a sysid fit result.json ({err})") from None
+    if not free:
+        raise CommandError(f"--fit {path}: no free parameter with a standard deviation")
+    index = [ordered.index(name) for name in free]
+    if correlation.shape != (len(ordered), len(ordered)):
+        raise CommandError(f"--fit {path}: the correlation is not {len(ordered)}×{len(ordered)}")
+    spread = np.array([float(entries[name]["std"]) / values[name] for name in free])
+    covariance = correlation[np.ix_(index, index)] * np.outer(spread, spread)
+    base = nominal if nominal is not None else sysid.load_params("quanser2010")
+    try:
+        return base.replace(**values), free, covariance
+    except sysid.SysidError as err:
+        raise CommandError(f"--fit {path}: {err}") from None
+
+
+def _join_processes(args) -> None:
+    explicit = [args.coordinator, args.num_processes, args.process_id]
+    if args.cluster and any(v is not None for v in explicit):
+        raise CommandError("--cluster or --coordinator/--num-processes/--process-id, not both")
+    if any(v is not None for v in explicit):
+        if any(v is None for v in explicit):
+            raise CommandError("--coordinator, --num-processes and --process-id go together")
+        if not (args.num_processes >= 1 and 0 <= args.process_id < args.num_processes):
+            raise CommandError(f"--process-id {args.process_id} must be in 0 … "
+                               f"{args.num_processes - 1}")
+    elif not args.cluster:
+        return
+    # CPU devices talk through gloo (no effect on accelerators, which bring their own)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        if args.cluster:
+            jax.distributed.initialize()
+        else:
+            jax.distributed.initialize(coordinator_address=args.coordinator,
+                                       num_processes=args.num_processes,
+                                       process_id=args.process_id)
+    except (RuntimeError, ValueError) as err:
+        raise CommandError(f"cannot join the processes: {err}", status=1) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    check_positive(args.horizon, "--horizon", "seconds")
+    if args.n < 1:
+        raise CommandError(f"--n must be at least 1, got {args.n}")
+    if args.worst < 0:
+        raise CommandError(f"--worst must be >= 0, got {args.worst}")
+    limits = {metric: getattr(args, flag) for flag, metric in LIMIT_FLAGS.items()
+              if getattr(args, flag) is not None}
+    for metric, value in limits.items():
+        if not math.isfinite(value):
+            raise CommandError(f"the limit on {metric} must be finite, got {value:g}")
+    if args.fit is None and args.params is None:
+        raise CommandError("--params is needed with --vary (--fit brings its own estimate)")
+    nominal, plant = None, None
+    if args.params is not None:
+        nominal, _, plant = parameters(args.params, args.set, plant=args.plant)
+    if args.tune:
+        try:
+            design = cert.LoopDesign.from_dict(_read_json(args.tune, "--tune"),
+                                               horizon=args.horizon)
+        except sysid.ArgumentError as err:
+            raise CommandError(f"--tune {args.tune}: {err}") from None
+        wrong = sorted(set(limits) - set(cert.LOOP_METRICS))
+    else:
+        document = _read_json(args.shaper, "--shaper")
+        try:
+            design = sysid.shaping.Shaper.from_dict(document)
+        except sysid.SysidError as err:
+            raise CommandError(f"--shaper {args.shaper}: {err}") from None
+        wrong = sorted(set(limits) - set(cert.SHAPER_METRICS))
+    if wrong:
+        flag = next(f for f, m in LIMIT_FLAGS.items() if m == wrong[0]).replace("_", "-")
+        raise CommandError(f"--{flag} does not apply to --{'tune' if args.tune else 'shaper'}")
+    _join_processes(args)  # before anything starts JAX's backend, after the checks
+    reporting = jax.process_index() == 0  # only process 0 plans and writes the output
+    targets, json_path, _ = json_and_plot_paths(args, "certify") if reporting else (None,) * 3
+    if args.fit is not None:
+        center, free, covariance = _from_fit(args.fit, nominal)
+        samples = cert.draw_plants(center, args.n, seed=args.seed, free=free,
+                                   covariance=covariance)
+    else:
+        samples = cert.draw_plants(nominal, args.n, seed=args.seed,
+                                   ranges=_vary(args.vary, nominal))
+    result = cert.certify(design, samples, limits=limits, plant=plant,
+                          max_samples=max_samples(args))
+    if not reporting:
+        return 0
+    document = result.to_dict(worst=args.worst)
+    print(f"certified {result.kind} on {result.n} plants ({result.devices} device(s), "
+          f"{result.processes} process(es)); varied: {', '.join(sorted(result.params))}")
+    for name, row in document["metrics"].items():
+        quantiles = ", ".join(f"{q} {_text(v)}" for q, v in row["quantiles"].items())
+        limit = "" if row["limit"] is None else f"  (limit {row['limit']:g})"
+        print(f"  {name:<24} worst {_text(row['worst'])}  quantiles {quantiles}{limit}")
+    if limits:
+        print(f"meeting the specification: {100 * result.fraction_meeting():.2f} % of "
+              f"{result.n}")
+    commit_files(targets, {} if json_path is None else {json_path: json_writer(document)})
+    if json_path is not None:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _text(value) -> str:
+    return "inf" if value is None else f"{value:.4g}"
