@@ -246,8 +246,12 @@ def run_ours(method: str, batch: int, n: int, *, memory: bool) -> tuple[dict, np
 
     timing = best_time(call)
     x_traj0 = np.asarray(call()[0])
+    # The floor: a kernel that only writes an array of the states' shape, timed next to us.
+    write = jax.jit(lambda value: jnp.full((batch, n, len(X0)), value))
+    floor = best_time(lambda: jax.block_until_ready(write(jnp.float64(1.0))))["best_s"]
     record = {"method": method, "set": SETS[method], "batch": batch, "n": n, **timing,
-              "traj_steps_per_s": batch * n / timing["best_s"]}
+              "traj_steps_per_s": batch * n / timing["best_s"], "write_floor_s": floor,
+              "times_write_floor": timing["best_s"] / floor}
     if memory:
         wrapped = jax.jit(lambda p, v, s: sysid.simulate(p, v, dt=DT, x0=s, method=method))
         stats = wrapped.lower(params, u, x0).compile().memory_analysis()
@@ -487,10 +491,11 @@ def report(results: dict) -> str:
         + f". dt = {DT * 1e3:g} ms, x0 = {list(X0)}, PRBS ±{LEVEL} V "
         f"(hold {HOLD}), Ks ×U[{1 - KS_SPREAD:g}, {1 + KS_SPREAD:g}] per trajectory.",
         "",
-        "| method | B | N | first call (s) | our time per call (s) | our traj-steps/s "
+        "| method | B | N | first call (s) | our time per call (s) | bare write of the "
+        "states (s) | × that floor | our traj-steps/s "
         "| XLA peak (MB) | reference | reference per-trajectory time (s) "
         "| speedup per trajectory (ours vs reference) | traj 0 max abs Δx vs reference |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     refs = results["references"]
     for case in results["cases"]:
@@ -499,11 +504,13 @@ def report(results: dict) -> str:
         ref_time = case["reference_best_per_traj_s"]
         if case.get("skipped"):
             lines.append(f"| {case['method']} | {case['batch']} | {case['n']} | — | skipped: "
-                         f"{case['skipped']} | — | — | {ref_name} | {ref_time:.3g} | — | — |")
+                         f"{case['skipped']} | — | — | — | — | {ref_name} | {ref_time:.3g} "
+                         "| — | — |")
             continue
         lines.append(
             f"| {case['method']} | {case['batch']} | {case['n']} | {case['first_s']:.3g} "
-            f"| {case['best_s']:.3g} | {case['traj_steps_per_s']:.3g} "
+            f"| {case['best_s']:.3g} | {case['write_floor_s']:.3g} "
+            f"| {case['times_write_floor']:.2f} | {case['traj_steps_per_s']:.3g} "
             f"| {fmt(case.get('xla_peak_mb'), '.1f')} | {ref_name} | {ref_time:.3g} "
             f"| {case['speedup']:.3g}× | {case['traj0_max_abs_diff']:.2g} |")
     ctl, ivp = refs["control"], refs["ivp"]
@@ -567,6 +574,13 @@ def targets(results: dict) -> list[dict]:
                               f"{TARGET_BATCH}",
                     "measured": f"{c['speedup']:.3g}× at B = {c['batch']}{note}",
                     "verdict": verdict(c["speedup"] >= goal and not note)})
+    for c in results["cases"]:
+        if c["method"] == "zoh" and c["batch"] in (1024, 16384) and not c.get("skipped"):
+            out.append({"target": f'"zoh" full states within 1.5× the bare write of them at '
+                                  f"B = {c['batch']}",
+                        "measured": f"{c['times_write_floor']:.2f}× ({c['best_s']:.3g} s "
+                                    f"against {c['write_floor_s']:.3g} s)",
+                        "verdict": verdict(c["times_write_floor"] <= 1.5)})
     err = results["accuracy"]["ode_max_abs_state_error"]
     out.append({"target": f'"ode" max abs state error ≤ {TARGET_ODE_ERROR:g}',
                 "measured": f"{err:.2g} (B = 1, {results['accuracy']['samples']} samples)",
