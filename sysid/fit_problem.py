@@ -69,18 +69,24 @@ def _segment(record, segment_duration: float | None, plant: Plant, init: Params)
     half = max(1, int(round(0.01 / dt)))
     padded = np.pad(y, ((0, 0), (half, half)), mode="edge")
     rates = (padded[:, 2 * half:] - padded[:, :-2 * half]) / (2 * half * dt)
-    guess = np.asarray(plant.state_guess(init, y.T, rates.T), dtype=float)  # (N, n)
+    guess = np.asarray(_state_guess(plant, init, y.T, rates.T), dtype=float)  # (N, n)
     starts = guess[index[:, 0]]
-    rest = np.asarray(plant.state_guess(init, y[:, 0], np.zeros(len(y))), dtype=float)
+    rest = np.asarray(_state_guess(plant, init, y[:, 0], np.zeros(len(y))), dtype=float)
     angle_scale = y.std(axis=1)
     angle_scale = np.where(angle_scale > 0, angle_scale, 1.0)
+    put = jax.device_put  # host arrays onto the device without a compiled conversion each
     return _Segmented(
-        u=jnp.asarray(u[index]), y=jnp.asarray(y[:, index[:, :length]]),
-        scale=jnp.asarray(angle_scale[:, None]),
-        state_scale=jnp.asarray(_state_scale(guess, plant.state_names)),
-        starts=starts, rest=rest, dt=dt, samples=n, u_full=jnp.asarray(u),
-        y_full=jnp.asarray(y),
+        u=put(u[index]), y=put(y[:, index[:, :length]]), scale=put(angle_scale[:, None]),
+        state_scale=put(_state_scale(guess, plant.state_names)),
+        starts=starts, rest=rest, dt=dt, samples=n, u_full=put(u), y_full=put(y),
     )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _state_guess(plant: Plant, params: Params, y, y_rate):
+    """:meth:`Plant.state_guess` as one compiled call (run eagerly it is a dozen small
+    operations, each compiled on its own the first time a process meets its shape)."""
+    return plant.state_guess(params, y, y_rate)
 
 
 def _state_scale(guess: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
@@ -178,6 +184,7 @@ class _Problem(NamedTuple):
     ties: tuple[tuple[str, str], ...] = ()  # (follower, leader): follower = leader
 
 
+@functools.partial(jax.jit, static_argnames="problem")
 def _unpack(z, init, units, data, problem: _Problem):
     params = init.replace(**{name: jnp.exp(z[i]) if log else units[i] * z[i]
                              for i, (name, log) in enumerate(zip(problem.free, problem.log,
@@ -260,4 +267,4 @@ class _Objective(NamedTuple):
         z = np.array(z, dtype=float)
         n_free = len(self.z_lower)
         z[:n_free] = np.clip(z[:n_free], self.z_lower, self.z_upper)
-        return jnp.asarray(z)
+        return jax.device_put(z)

@@ -16,9 +16,9 @@ import jax
 import numpy as np
 
 from .covariance import effective_samples, hac_meat, whitened_scores
-from .metrics import WhitenessTest, fit_percent, whiteness
+from .metrics import WhitenessTest, whiteness
 from .params import PARAM_NAMES, Params
-from .simulate import simulate
+from .simulate import plant_output_matrix, simulate
 
 Z95 = 1.959963984540054
 """The two-sided 95 % quantile of the standard normal."""
@@ -168,8 +168,9 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
                        coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
     states, fits, white = (list(column) for column in zip(*scores, strict=True))
-    effective = [{c: effective_samples(np.asarray(seg.y_full[i]) - np.asarray(
-                      plant.outputs(params, x)[:, plant.output_names.index(c)]))
+    matrix = np.asarray(plant_output_matrix(plant, params))
+    effective = [{c: effective_samples(np.asarray(seg.y_full)[i]
+                                       - x @ matrix[plant.output_names.index(c)])
                   for i, c in enumerate(plant.measured)}
                  for seg, x in zip(segs, states, strict=True)]
     if ci == "bootstrap":  # the states' rows; the parameters' are replaced by the resamples
@@ -257,6 +258,13 @@ def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -
     return Identifiability(s, condition, tolerance, combos)
 
 
+def _fit_percent(measured: np.ndarray, predicted: np.ndarray) -> float:
+    """:func:`sysid.fit_percent` of one channel, in numpy."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return float(100.0 * (1.0 - np.linalg.norm(measured - predicted)
+                              / np.linalg.norm(measured - measured.mean())))
+
+
 def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
     """Simulate one record from ``x0``; its states (N, n), FIT % and residual whiteness per
     measured channel."""
@@ -264,8 +272,9 @@ def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
                     coulomb_smoothing=coulomb_smoothing)
     x = np.asarray(traj.x)
     y = np.asarray(y)
-    fitted = [np.asarray(traj.output(name)) for name in plant.measured]
-    fits = {c: float(fit_percent(y[i], fitted[i])) for i, c in enumerate(plant.measured)}
+    outputs = x @ np.asarray(traj.output_matrix).T  # on the host: no small compiled ops
+    fitted = [outputs[:, plant.output_names.index(name)] for name in plant.measured]
+    fits = {c: _fit_percent(y[i], fitted[i]) for i, c in enumerate(plant.measured)}
     white = {c: whiteness(y[i] - fitted[i], lags=min(25, y.shape[1] - 3))
              for i, c in enumerate(plant.measured)}
     return x, fits, white

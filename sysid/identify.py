@@ -295,18 +295,19 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
         shapes=tuple((seg.u.shape[0], seg.y.shape[2], seg.samples) for seg in segs),
         first_fixed=first_fixed, method=method, coulomb_smoothing=float(coulomb_smoothing),
         plant=plant, ties=tuple(ties))
+    put = jax.device_put  # no compiled conversion per host array
     objective = _Objective(
-        init=init, units=jnp.asarray([c.unit for c in coordinates], dtype=float),
-        data=tuple((seg.u, seg.y, seg.scale, seg.state_scale, jnp.asarray(seg.rest),
-                    jnp.asarray(seg.dt)) for seg in segs),
-        weight=jnp.asarray(float(continuity_weight)), problem=problem,
+        init=init, units=put(np.array([c.unit for c in coordinates], dtype=float)),
+        data=tuple((seg.u, seg.y, seg.scale, seg.state_scale, put(np.asarray(seg.rest)),
+                    put(np.float64(seg.dt))) for seg in segs),
+        weight=put(np.float64(continuity_weight)), problem=problem,
         z_lower=np.array([c.lower for c in coordinates]),
         z_upper=np.array([c.upper for c in coordinates]))
     z0 = [np.array([c.of(float(getattr(init, name)))
                     for c, name in zip(coordinates, free, strict=True)])]
     for seg in segs:
         z0.append((seg.starts[1:] if first_fixed else seg.starts).ravel())
-    return objective, jnp.asarray(np.concatenate(z0))
+    return objective, put(np.concatenate(z0))
 
 
 def _warm_start(objective: _Objective, z, current: float, *, steps: int,
@@ -319,10 +320,10 @@ def _warm_start(objective: _Objective, z, current: float, *, steps: int,
     that failed to simulate are discarded."""
     import optax  # imported when first needed, as for the commands that do not fit
 
-    trial = jnp.asarray(z)
+    trial = jax.device_put(np.asarray(z, dtype=float))
     state = optax.adam(learning_rate).init(trial)
-    rate = jnp.asarray(float(learning_rate))
-    lower, upper = jnp.asarray(objective.z_lower), jnp.asarray(objective.z_upper)
+    rate = jax.device_put(np.float64(learning_rate))
+    lower, upper = jax.device_put(objective.z_lower), jax.device_put(objective.z_upper)
     trials, values, oks = [], [], []
     for _ in range(steps):
         jac, (r_trial, ok) = objective.linearize(trial)

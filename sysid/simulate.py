@@ -398,8 +398,15 @@ def simulate(
         raise SimulationError(_failure_message(int(status), max_steps))
     if u.shape != x.shape[:-1]:
         u = jnp.broadcast_to(u, x.shape[:-1])
-    return Trajectory(t=t, u=u, x=x, output_matrix=plant.output_matrix(params),
+    return Trajectory(t=t, u=u, x=x, output_matrix=plant_output_matrix(plant, params),
                       state_names=plant.state_names, output_names=plant.output_names)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def plant_output_matrix(plant: Plant, params: Params) -> Array:
+    """``plant.output_matrix(params)`` as one compiled call (eagerly, it is several small
+    operations, each compiled on its own the first time a process meets it)."""
+    return plant.output_matrix(params)
 
 
 def simulate_with_status(params, u, *, x0, dt, method="zoh", plant=None,
