@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _export
 from .params import _FIELDS, PARAM_SCALES, Params
 from .plants import Plant
 from .simulate import simulate_with_status
@@ -252,11 +253,13 @@ class _Objective(NamedTuple):
         return _unpack(z, self.init, self.units, self.data, self.problem)
 
     def linearize(self, z):
-        return _linearize(z, self.init, self.units, self.data, self.weight, self.problem)
+        return _export.call(_linearize, {"problem": self.problem}, z, self.init, self.units,
+                            self.data, self.weight)
 
     def cost(self, z) -> tuple[float, jnp.ndarray | None]:
         """½‖r‖² and r, or (inf, None) where the simulation failed or went non-finite."""
-        r, ok = _residuals(z, self.init, self.units, self.data, self.weight, self.problem)
+        r, ok = _export.call(_residuals, {"problem": self.problem}, z, self.init, self.units,
+                             self.data, self.weight)
         value = 0.5 * float(r @ r)
         if not (bool(ok) and math.isfinite(value)):
             return math.inf, None

@@ -29,6 +29,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from . import _export
 from ._checks import concrete_reals, first_bad
 from .data import Experiment
 from .errors import ArgumentError
@@ -416,9 +417,9 @@ def simulate_with_status(params, u, *, x0, dt, method="zoh", plant=None,
     """:func:`simulate` without the checks: ``(t, x, status)``, status 0 when it went
     well (for callers that handle failures themselves inside their own ``jit``, like the
     fit). ``u`` and ``x0`` must already be float arrays of one dtype."""
-    return _simulate(params, u, x0, dt, plant=get_plant(plant), method=method, rtol=rtol,
-                     atol=atol, max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
-                     autodiff=autodiff)
+    static = dict(plant=get_plant(plant), method=method, rtol=rtol, atol=atol,
+                  max_steps=max_steps, coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
+    return _export.call(_simulate, static, params, u, x0, dt)
 
 
 def shard_batch(tree, *, devices=None):

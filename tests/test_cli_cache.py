@@ -72,3 +72,51 @@ def test_an_unwritable_cache_costs_only_speed(tmp_path):
         locked.chmod(0o700)
     assert done.returncode == 0 and done.stderr == ""
     assert not (locked / "cache").exists()
+
+
+def test_a_repeated_fit_loads_its_traced_programs(tmp_path):
+    cache = tmp_path / "cache"
+    log = Path(__file__).parents[1] / "data" / "quanser2010_prbs.csv"
+    args = ["fit", str(log), "--init", "quanser2010", "--set", "Ks=0.8,Jl=0.0025"]
+    first = _command(args + ["--out", "a"], cache, tmp_path)
+    assert first.returncode == 0, first.stderr
+    exported = sorted(p.name for p in (cache / "exported").iterdir())
+    assert any(name.startswith("linearize-") for name in exported), exported
+    second = _command(args + ["--out", "b"], cache, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in (cache / "exported").iterdir()) == exported
+    assert (tmp_path / "a" / "result.json").read_text() == \
+        (tmp_path / "b" / "result.json").read_text()
+
+
+def test_an_exported_program_gives_the_direct_answer(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sysid import _export
+
+    @jax.jit
+    def scaled(x, params, *, power):
+        return jnp.sum(x ** power) * params["k"], x[::2]
+
+    x = jnp.linspace(0.0, 1.0, 9)
+    params = {"k": np.float64(3.0)}
+    direct = scaled(x, params, power=3)
+    _export.set_directory(tmp_path)
+    try:
+        first = _export.call(scaled, {"power": 3}, x, params)
+        _export._LOADED.clear()  # as a new process: read back from the file
+        again = _export.call(scaled, {"power": 3}, x, params)
+        assert len(list(tmp_path.iterdir())) == 1
+        def host(x):  # a host callback cannot be exported: called directly instead
+            return jax.pure_callback(lambda v: np.asarray(v) * 2, x, x)
+        fallback = _export.call(jax.jit(host), {}, x)
+        assert len(list(tmp_path.iterdir())) == 1  # nothing was exported for it
+    finally:
+        _export.set_directory(None)
+        _export._LOADED.clear()
+    for got in (first, again):
+        assert float(got[0]) == float(direct[0])
+        assert np.array_equal(np.asarray(got[1]), np.asarray(direct[1]))
+    assert np.array_equal(np.asarray(fallback), 2 * np.asarray(x))

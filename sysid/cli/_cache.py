@@ -7,6 +7,9 @@ the user's cache directory: ``$SYSID_CACHE_DIR`` if set; else ``$XDG_CACHE_HOME/
 (``~/.cache/sysid`` where that is unset) on Linux and other Unix systems,
 ``~/Library/Caches/sysid`` on macOS and ``%LOCALAPPDATA%\\sysid\\cache`` on Windows.
 
+The fit's and the simulation's traced programs are kept beside it, under ``exported/``
+(:mod:`sysid._export`), so that a new process does not trace them again either.
+
 It is off with ``--no-cache`` or ``SYSID_NO_CACHE=1``. A cache directory the caller chose for
 JAX itself (``JAX_COMPILATION_CACHE_DIR``, or ``jax.config`` when :func:`sysid.cli.main` is
 called in-process) is used instead, with its settings. JAX creates the directory at the first
@@ -76,6 +79,9 @@ def enable_compilation_cache(*, disabled: bool = False,
     warnings.filterwarnings("ignore", message=".*persistent compilation cache.*",
                             category=UserWarning)
     jax.config.update("jax_compilation_cache_dir", str(directory))
+    from .. import _export
+
+    _export.set_directory(directory / "exported")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     jax.config.update("jax_compilation_cache_max_size", MAX_CACHE_BYTES)
