@@ -86,20 +86,23 @@ class DeflectionSign(NamedTuple):
     reversed: bool
 
 
-def _hub_held_response(theta: np.ndarray, omega: float, dt: float) -> np.ndarray:
-    """−s²/(s² + 0.2ω s + ω²) applied to ``theta`` (N,) sampled every ``dt`` [s], by the
-    bilinear (Tustin) transform from rest: the denominator's recursion is one banded
-    triangular solve (scipy.signal, which would do the same, costs a second to import)."""
-    import scipy.linalg
-
-    k2, c = (2.0 / dt) ** 2, 0.2 * omega * 2.0 / dt
-    numerator = np.array([-k2, 2 * k2, -k2])
-    denominator = np.array([k2 + c + omega**2, 2 * omega**2 - 2 * k2, k2 - c + omega**2])
-    driven = np.convolve(theta, numerator)[:theta.size]
-    bands = np.zeros((3, theta.size))
-    for lag in range(3):  # row `lag` of the lower-banded form holds the lag-th subdiagonal
-        bands[lag, :theta.size - lag] = denominator[lag]
-    return scipy.linalg.solve_banded((2, 0), bands, driven)
+def _hub_held_response(theta: np.ndarray, omegas: np.ndarray, dt: float) -> np.ndarray:
+    """−s²/(s² + 0.2ω s + ω²) applied to ``theta`` (N,) sampled every ``dt`` [s], for each ω
+    of ``omegas`` (K,) [rad/s]: (K, N), by the bilinear (Tustin) transform from rest. The
+    recursion runs once over the samples for all K filters (numpy; scipy.signal, which
+    would do the same, costs a second to import)."""
+    k2 = (2.0 / dt) ** 2
+    c = 0.2 * omegas * 2.0 / dt
+    d0 = k2 + c + omegas**2
+    d1, d2 = (2 * omegas**2 - 2 * k2) / d0, (k2 - c + omegas**2) / d0
+    driven = np.convolve(theta, [-k2, 2 * k2, -k2])[:theta.size][None, :] / d0[:, None]
+    out = np.empty((omegas.size, theta.size))
+    previous, before = np.zeros(omegas.size), np.zeros(omegas.size)
+    for k in range(theta.size):
+        current = driven[:, k] - d1 * previous - d2 * before
+        out[:, k] = current
+        previous, before = current, previous
+    return out
 
 
 def deflection_sign(record: Any, params: Params) -> DeflectionSign:
@@ -121,11 +124,10 @@ def deflection_sign(record: Any, params: Params) -> DeflectionSign:
     nyquist = math.pi / dt
     best = (0.0, hub_held / (2 * math.pi))
     centred = alpha - alpha.mean()
-    for factor in np.geomspace(0.5, 2.0, 13):
-        omega = hub_held * float(factor)
-        if not omega < 0.5 * nyquist:
-            continue
-        predicted = _hub_held_response(theta - theta[0], omega, dt)
+    omegas = hub_held * np.geomspace(0.5, 2.0, 13)
+    omegas = omegas[omegas < 0.5 * nyquist]
+    responses = _hub_held_response(theta - theta[0], omegas, dt)
+    for omega, predicted in zip(omegas, responses, strict=True):
         spread = float(np.std(predicted) * np.std(centred))
         if spread <= 0:
             continue

@@ -6,7 +6,6 @@ on (:func:`grid_samples`)."""
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 from jax.typing import ArrayLike
 
 from ..errors import ArgumentError, ParamsError, WorkLimitError
@@ -59,6 +58,8 @@ def lqr(params: Params, q: ArrayLike | None = None, r: ArrayLike | None = None, 
     if q.shape != (size, size):
         raise ArgumentError(f"q must be ({size}, {size}) for plant {plant.spec}, got shape "
                             f"{q.shape}", argument="q")
+    import scipy.linalg
+
     lin = linear_model(params, plant=plant)
     a, b = np.asarray(lin.A, float), np.asarray(lin.B, float)
     if dt is None:

@@ -14,7 +14,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -111,6 +110,8 @@ class ClosedLoop(eqx.Module):
 
 def _filter_matrices(hz: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH discretisation of z̈ = ω²(y − z) − 2ζω ż (states z, ż; ż is the rate)."""
+    import scipy.linalg
+
     w = 2 * math.pi * hz
     a = np.array([[0.0, 1.0, 0.0], [-w * w, -2 * zeta * w, w * w], [0.0, 0.0, 0.0]])
     e = scipy.linalg.expm(a * dt)
