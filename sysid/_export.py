@@ -48,9 +48,15 @@ def call(function: Callable, static: Mapping[str, Any], *args: Any) -> Any:
     if _DIRECTORY is None:
         return function(*args, **static)
     leaves, tree = jax.tree.flatten(args)
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+    if any(isinstance(leaf, jax.core.Tracer) or (isinstance(leaf, jax.Array)
+                                                  and len(leaf.sharding.device_set) > 1)
+           for leaf in leaves):  # inside a trace, or spread over devices: as it is
         return function(*args, **static)
-    leaves = [leaf if isinstance(leaf, jax.Array) else np.asarray(leaf) for leaf in leaves]
+    # All on one device and committed to it: a jit of an exported program compiles again
+    # for each mix of committed and uncommitted arguments.
+    device = jax.devices()[0]
+    leaves = [jax.device_put(leaf if isinstance(leaf, jax.Array) else np.asarray(leaf), device)
+              for leaf in leaves]
     from . import __version__
 
     signature = repr((function.__module__, function.__qualname__, sorted(static.items()),
