@@ -90,7 +90,9 @@ def _hub_held_response(theta: np.ndarray, omegas: np.ndarray, dt: float) -> np.n
     """−s²/(s² + 0.2ω s + ω²) applied to ``theta`` (N,) sampled every ``dt`` [s], for each ω
     of ``omegas`` (K,) [rad/s]: (K, N), by the bilinear (Tustin) transform from rest. The
     recursion runs once over the samples for all K filters (numpy; scipy.signal, which
-    would do the same, costs a second to import)."""
+    would do the same, costs a second to import). A loop over time, but over all K at each
+    step: 8.5 ms for 5000 samples × 13 filters, and 1.7 s for 10⁶ samples, as long as
+    scipy.linalg's banded solve, one filter at a time, takes (measured 2026-12-16)."""
     k2 = (2.0 / dt) ** 2
     c = 0.2 * omegas * 2.0 / dt
     d0 = k2 + c + omegas**2
