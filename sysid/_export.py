@@ -36,10 +36,6 @@ def set_directory(path: str | os.PathLike | None) -> None:
     _DIRECTORY = None if path is None else Path(path)
 
 
-def directory() -> Path | None:
-    return _DIRECTORY
-
-
 def call(function: Callable, static: Mapping[str, Any], *args: Any) -> Any:
     """``function(*args, **static)``, through an exported program when a directory is set.
 

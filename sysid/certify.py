@@ -210,14 +210,13 @@ def _evaluate(samples: Params, n: int, evaluate_group, names: tuple[str, ...]) -
     per_process = -(-blocks // processes)
     local = np.full((per_process * BLOCK, len(names)), np.nan)
     for start in range(0, len(mine), len(devices)):
-        group = mine[start:start + len(devices)]
-        group = group + [group[-1]] * (len(devices) - len(group))  # whole groups only
+        real = mine[start:start + len(devices)]
+        group = real + [real[-1]] * (len(devices) - len(real))  # whole groups only
         rows = np.concatenate([np.arange(b * BLOCK, (b + 1) * BLOCK) for b in group])
         chunk = samples.replace(**{k: v[rows] for k, v in filled.items()})
         values = np.asarray(evaluate_group(shard_batch(chunk, devices=devices)))
-        for j, b in enumerate(group[:len(mine[start:start + len(devices)])]):
-            slot = mine.index(b)
-            local[slot * BLOCK:(slot + 1) * BLOCK] = values[j * BLOCK:(j + 1) * BLOCK]
+        # block real[j] is this process's block number start + j
+        local[start * BLOCK:(start + len(real)) * BLOCK] = values[:len(real) * BLOCK]
     if processes > 1:
         from jax.experimental import multihost_utils
 
