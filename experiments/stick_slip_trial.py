@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 import real_flexlink  # noqa: E402
 
 import sysid  # noqa: E402
-from sysid.simulate import effective_input, zoh_matrices  # noqa: E402
+from sysid.simulate import effective_input  # noqa: E402
+from sysid.zoh import zoh_matrices  # noqa: E402
 
 PLANT = sysid.get_plant("flexlink:2")
 FREE = ("Ks", "Jl", "Km", "Kt", "Tc", "u0", "gs", "Ks2", "Jl2", "c2")

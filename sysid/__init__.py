@@ -98,9 +98,10 @@ from .select import select as select
 from .shaping import Shaper as Shaper
 from .shaping import ShaperDesign as ShaperDesign
 from .simulate import Trajectory as Trajectory
-from .simulate import discretize as discretize
 from .simulate import shard_batch as shard_batch
 from .simulate import simulate as simulate
+from .simulate import simulate_reduce as simulate_reduce
 from .simulate import synthesize as synthesize
+from .zoh import discretize as discretize
 
 __version__ = "0.1.0"

@@ -23,7 +23,8 @@ from .limits import MAX_STATE_SAMPLES, check_work
 from .model import OUTPUT_NAMES, LinearModel, linear_model, modes
 from .params import Params
 from .plants import Plant, get_plant
-from .simulate import Trajectory, check_dt, simulate, zoh_matrices
+from .simulate import Trajectory, check_dt, simulate
+from .zoh import zoh_matrices
 
 # --- step metrics ----------------------------------------------------------------------------
 

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -39,6 +41,7 @@ from .params import Params
 from .plants import FLEXJOINT, Plant, get_plant
 from .stepper import adaptive_step, tsit5_step
 from .tolerances import DEFAULT_TOLERANCES
+from .zoh import discretize, zoh_outputs, zoh_states
 
 METHODS = ("zoh", "ode")
 
@@ -102,84 +105,6 @@ def effective_input(params: Params, u: ArrayLike) -> Array:
     return u + jnp.asarray(params.u0, u.dtype)[..., None]
 
 
-def zoh_matrices(A: ArrayLike, B: ArrayLike, dt: ArrayLike) -> tuple[Array, Array]:
-    """Exact ZOH discretisation of ẋ = A x + B u: ``Ad`` (..., n, n) = e^{A dt} and ``Bd``
-    (..., n, m) = ∫₀^dt e^{A s} ds · B, from one matrix exponential of [[A, B], [0, 0]]·dt."""
-    A, B = jnp.asarray(A), jnp.asarray(B)
-    n, m = A.shape[-1], B.shape[-1]
-    batch = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
-    top = jnp.concatenate([jnp.broadcast_to(A, batch + (n, n)),
-                           jnp.broadcast_to(B, batch + (n, m))], -1)
-    augmented = jnp.concatenate([top, jnp.zeros(batch + (m, n + m), top.dtype)], -2) * dt
-    e = jax.scipy.linalg.expm(augmented)
-    return e[..., :n, :n], e[..., :n, n:]
-
-
-def discretize(params: Params, dt: ArrayLike, *, plant: str | Plant | None = None
-               ) -> tuple[Array, Array]:
-    """Exact ZOH discretisation (:func:`zoh_matrices`) of the plant's linear model about its
-    rest state: ``Ad`` (..., n, n) and ``Bd`` (..., n)."""
-    lin = get_plant(plant).linear_model(params, gravity=True)
-    ad, bd = zoh_matrices(lin.A, lin.B, dt)
-    return ad, bd[..., 0]
-
-
-def _block_length(n: int) -> int:
-    """Block length L for :func:`_zoh`: about 16–32, a divisor of ``n`` when one is near."""
-    if n <= 32:
-        return n
-    for length in (25, 20, 24, 16, 32, 30, 28, 18, 22, 26, 27, 21, 19, 17, 23, 29, 31):
-        if n % length == 0:
-            return length
-    return 24
-
-
-def _zoh(ad: Array, bd: Array, u: Array, x0: Array) -> Array:
-    """States (B, N, n) of x_{k+1} = Ad x_k + Bd u_k; ``ad`` (P,n,n), ``bd`` (P,n), P ∈ {1, B}.
-
-    Blocked so that nearly all work is one matrix product with the output in its final
-    layout: the N samples are cut into nb blocks of L; the state at step i of block b is
-    Ad^i s_b + Σ_{j<i} Ad^{i−1−j} Bd u_{b,j}, i.e. [s_b, u_b] (n+L) times a fixed
-    (n+L) × nL matrix of matrix powers and Markov parameters. Only the block starts s_b are
-    chained sequentially (nb steps on the whole batch, batch along the minor axis).
-    """
-    batch, n = u.shape
-    size = ad.shape[-1]
-    length = _block_length(n)
-    n_blocks = -(-n // length)
-    u_blocks = jnp.pad(u, ((0, 0), (0, n_blocks * length - n))).reshape(batch, n_blocks, length)
-
-    def next_power(power, _):
-        return power @ ad, power
-
-    eye = jnp.broadcast_to(jnp.eye(size, dtype=ad.dtype), ad.shape)
-    ad_block, powers = jax.lax.scan(next_power, eye, None, length=length)
-    powers = jnp.moveaxis(powers, 0, 1)  # (P, L, n, n): Ad^i
-    markov = jnp.einsum("pirc,pc->pir", powers, bd)  # (P, L, n): Ad^i Bd
-    lag = jnp.arange(length)[:, None] - 1 - jnp.arange(length)[None, :]
-    forced = jnp.where((lag >= 0)[None, :, :, None], markov[:, jnp.clip(lag, 0, None)], 0.0)
-    # forced (P, L_i, L_j, n): response at step i to u_j; the block end is Ad^{L-1-j} Bd u_j
-    ends = jnp.einsum("pjr,bnj->bnr", markov[:, ::-1], u_blocks) if ad.shape[0] == 1 else \
-        jnp.einsum("bjr,bnj->bnr", markov[:, ::-1], u_blocks)
-    a_block = jnp.moveaxis(ad_block, 0, -1)  # (n, n, P)
-
-    def chain(start, end):  # start, end (n, B)
-        return jnp.stack([sum(a_block[r, c] * start[c] for c in range(size))
-                          for r in range(size)]) + end, start
-
-    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
-    lhs = jnp.concatenate([jnp.transpose(starts, (2, 0, 1)), u_blocks], -1)  # (B, nb, n+L)
-    rhs = jnp.concatenate([jnp.swapaxes(powers, -1, -2).transpose(0, 2, 1, 3),
-                           forced.transpose(0, 2, 1, 3)], 1)  # (P, n+L, L, n)
-    rhs = rhs.reshape(rhs.shape[0], size + length, size * length)
-    if ad.shape[0] == 1:
-        states = (lhs.reshape(-1, size + length) @ rhs[0]).reshape(batch, n_blocks * length,
-                                                                    size)
-    else:
-        states = jnp.matmul(lhs, rhs).reshape(batch, n_blocks * length, size)
-    return states if n_blocks * length == n else states[:, :n]
-
-
 def _ode(
     plant: Plant, params: Params, u: Array, x0: Array, dt: Array, *, rtol: float, atol: float,
     max_steps: int, coulomb_smoothing: float, autodiff: str,
@@ -234,16 +159,25 @@ _ODE_CHUNK = 1024
 """Batch size above which ``"ode"`` runs chunk by chunk, so that its working set stays in
 cache (about 1.2× faster at B = 8192 on a 2-core CPU; ``"zoh"`` gains nothing from it)."""
 
+_REDUCE_CHUNK = 128
+"""Trajectories per chunk of a reduced ``"zoh"`` simulation, whose outputs then stay in
+cache until reduced (64–256 measured within 15 % of each other at B = 1024, N = 5000)."""
+
 
 @functools.partial(
     jax.jit,
     static_argnames=("plant", "method", "rtol", "atol", "max_steps", "coulomb_smoothing",
-                     "autodiff"),
+                     "autodiff", "reduce", "outputs"),
 )
 def _simulate(params, u, x0, dt, *, plant, method, rtol, atol, max_steps, coulomb_smoothing,
-              autodiff):
+              autodiff, reduce=None, outputs=None):
     """(t (N,), x (batch..., N, n), status); parameter leaves are cast
-    to the dtype of ``u``, which is the commanded voltage (bias and delay applied here)."""
+    to the dtype of ``u``, which is the commanded voltage (bias and delay applied here).
+
+    With ``reduce``, the second element is instead ``reduce(y)`` for each trajectory, the
+    pytree's leaves with the batch axes in front, where y (N, len(outputs)) holds the
+    outputs indexed by ``outputs``; the batch runs chunk by chunk so that no more than a
+    chunk's outputs (and, for ``"zoh"``, no states at all) are ever formed."""
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf, u.dtype), params)
     x0 = x0.astype(u.dtype)
     size = plant.n_states
@@ -261,19 +195,41 @@ def _simulate(params, u, x0, dt, *, plant, method, rtol, atol, max_steps, coulom
 
     p_flat = jax.tree.map(flatten_params, params)
 
-    def run(p, u_chunk, x0_chunk):
+    def states(p, u_chunk, x0_chunk):
         u_chunk = effective_input(p, u_chunk)
         if method == "zoh":
             ad, bd = discretize(p, dt, plant=plant)
-            return _zoh(ad.reshape(-1, size, size), bd.reshape(-1, size), u_chunk,
-                        x0_chunk), False
+            return zoh_states(ad.reshape(-1, size, size), bd.reshape(-1, size), u_chunk,
+                              x0_chunk), False
         return _ode(plant, p, u_chunk, x0_chunk, dt, rtol=rtol, atol=atol,
                     max_steps=max_steps, coulomb_smoothing=coulomb_smoothing,
                     autodiff=autodiff)
 
-    chunk = _ODE_CHUNK if method == "ode" else flat
+    def reduced(p, u_chunk, x0_chunk):
+        c = plant.output_matrix(p)[..., list(outputs), :]
+        c = c.reshape(-1, len(outputs), size)
+        if method == "zoh":
+            ad, bd = discretize(p, dt, plant=plant)
+            y = zoh_outputs(ad.reshape(-1, size, size), bd.reshape(-1, size), c,
+                            effective_input(p, u_chunk), x0_chunk)
+            failed = False
+        else:
+            x, failed = states(p, u_chunk, x0_chunk)
+            y = jnp.einsum("bon,bkn->bko", jnp.broadcast_to(c, (x.shape[0],) + c.shape[1:]), x)
+        # a non-finite state reaches every output through C's nonzero entries
+        return jax.vmap(reduce)(y), failed, jnp.all(jnp.isfinite(y[:, -1]))
+
+    def run(p, u_chunk, x0_chunk):
+        if reduce is not None:
+            return reduced(p, u_chunk, x0_chunk)
+        x, failed = states(p, u_chunk, x0_chunk)
+        # Both recursions carry a non-finite state forward, so the last state tells.
+        return x, failed, jnp.all(jnp.isfinite(x[:, -1]))
+
+    chunk = (_ODE_CHUNK if method == "ode" else _REDUCE_CHUNK if reduce is not None
+             else flat)
     if flat <= chunk:
-        x, solver_failed = run(p_flat, u_flat, x0_flat)
+        result, solver_failed, finite = run(p_flat, u_flat, x0_flat)
     else:
         n_chunks = -(-flat // chunk)
 
@@ -290,14 +246,14 @@ def _simulate(params, u, x0, dt, *, plant, method, rtol, atol, max_steps, coulom
             mapped, u_chunk, x0_chunk = args
             return run(eqx.combine(mapped, p_fixed), u_chunk, x0_chunk)
 
-        x, failures = jax.lax.map(run_chunk, (p_mapped, split(u_flat), split(x0_flat)))
-        x = x.reshape((n_chunks * chunk,) + x.shape[2:])[:flat]
-        solver_failed = jnp.any(failures)
-    # Both recursions carry a non-finite state forward, so the last state tells.
-    status = jnp.where(solver_failed, _SOLVER_FAILED,
-                       jnp.where(jnp.all(jnp.isfinite(x[:, -1])), _OK, _NON_FINITE))
-    x = x.reshape(batch + (n, size))
-    return jnp.arange(n, dtype=u.dtype) * dt, x, status
+        result, failures, finite = jax.lax.map(run_chunk,
+                                               (p_mapped, split(u_flat), split(x0_flat)))
+        result = jax.tree.map(lambda leaf: leaf.reshape((n_chunks * chunk,) + leaf.shape[2:])
+                              [:flat], result)
+        solver_failed, finite = jnp.any(failures), jnp.all(finite)
+    status = jnp.where(solver_failed, _SOLVER_FAILED, jnp.where(finite, _OK, _NON_FINITE))
+    result = jax.tree.map(lambda leaf: leaf.reshape(batch + leaf.shape[1:]), result)
+    return jnp.arange(n, dtype=u.dtype) * dt, result, status
 
 
 _OK, _NON_FINITE, _SOLVER_FAILED = 0, 1, 2
@@ -334,6 +290,51 @@ def check_dt(dt: ArrayLike, *, argument: str = "dt") -> None:
                             f"{found[0]!r}{found[1]}", argument=argument)
 
 
+def _checked_inputs(params, u, x0, *, dt, method, plant, autodiff):
+    """The checks :func:`simulate` and :func:`simulate_reduce` share: (plant, u, x0) as a
+    :class:`Plant`, a float array (..., N) and an array (..., n) of its dtype."""
+    plant = get_plant(plant)
+    if method not in METHODS:
+        raise ArgumentError(f"method must be one of {METHODS}, got {method!r}", argument="method")
+    if autodiff not in ("reverse", "forward"):
+        raise ArgumentError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}",
+                            argument="autodiff")
+    check_dt(dt)
+    plant.check_params(params)
+    u = jnp.asarray(u)
+    if u.ndim == 0:
+        raise ArgumentError("u must have a time axis: shape (..., N)", argument="u")
+    if u.shape[-1] == 0:
+        raise ArgumentError(f"u must hold at least one time sample: shape (..., N) with "
+                            f"N >= 1, got shape {u.shape}", argument="u")
+    if not jnp.issubdtype(u.dtype, jnp.floating):
+        u = u.astype(jnp.result_type(float))
+    size = plant.n_states
+    if x0 is None:
+        x0 = np.zeros(size, u.dtype)
+    elif not isinstance(x0, jax.Array):
+        x0 = np.asarray(x0, u.dtype)
+    if x0.shape[-1:] != (size,):
+        raise ArgumentError(f"x0 must have shape (..., {size}) for plant {plant.spec}, got "
+                            f"{x0.shape}", argument="x0")
+    return plant, u, x0
+
+
+def _raise_on_failure(result, status, max_steps: int):
+    """``result``, or :class:`SimulationError` for a failed ``status`` (inside a caller's
+    trace, an ``equinox`` runtime error on every leaf of ``result``)."""
+    if isinstance(status, jax.core.Tracer):  # inside the caller's jit/grad: fail at run time
+        def guard(leaf):
+            for code in (_NON_FINITE, _SOLVER_FAILED):
+                leaf = eqx.error_if(leaf, status == code, _failure_message(code, max_steps))
+            return leaf
+
+        return jax.tree.map(guard, result)
+    if int(status) != _OK:
+        raise SimulationError(_failure_message(int(status), max_steps))
+    return result
+
+
 def simulate(
     params: Params,
     u: ArrayLike,
@@ -365,42 +366,63 @@ def simulate(
     the solver fails or a state becomes non-finite (inside a caller's ``jit``, an
     ``equinox`` runtime error with the same text).
     """
-    plant = get_plant(plant)
-    if method not in METHODS:
-        raise ArgumentError(f"method must be one of {METHODS}, got {method!r}", argument="method")
-    if autodiff not in ("reverse", "forward"):
-        raise ArgumentError(f"autodiff must be 'reverse' or 'forward', got {autodiff!r}",
-                            argument="autodiff")
-    check_dt(dt)
-    plant.check_params(params)
-    u = jnp.asarray(u)
-    if u.ndim == 0:
-        raise ArgumentError("u must have a time axis: shape (..., N)", argument="u")
-    if u.shape[-1] == 0:
-        raise ArgumentError(f"u must hold at least one time sample: shape (..., N) with "
-                            f"N >= 1, got shape {u.shape}", argument="u")
-    if not jnp.issubdtype(u.dtype, jnp.floating):
-        u = u.astype(jnp.result_type(float))
-    size = plant.n_states
-    if x0 is None:
-        x0 = np.zeros(size, u.dtype)
-    elif not isinstance(x0, jax.Array):
-        x0 = np.asarray(x0, u.dtype)
-    if x0.shape[-1:] != (size,):
-        raise ArgumentError(f"x0 must have shape (..., {size}) for plant {plant.spec}, got "
-                            f"{x0.shape}", argument="x0")
+    plant, u, x0 = _checked_inputs(params, u, x0, dt=dt, method=method, plant=plant,
+                                   autodiff=autodiff)
     t, x, status = simulate_with_status(
         params, u, x0=x0, dt=dt, method=method, plant=plant, rtol=rtol, atol=atol,
         max_steps=max_steps, coulomb_smoothing=coulomb_smoothing, autodiff=autodiff)
-    if isinstance(status, jax.core.Tracer):  # inside the caller's jit/grad: fail at run time
-        x = eqx.error_if(x, status == _NON_FINITE, _failure_message(_NON_FINITE, max_steps))
-        x = eqx.error_if(x, status == _SOLVER_FAILED, _failure_message(_SOLVER_FAILED, max_steps))
-    elif int(status) != _OK:
-        raise SimulationError(_failure_message(int(status), max_steps))
+    x = _raise_on_failure(x, status, max_steps)
     if u.shape != x.shape[:-1]:
         u = jnp.broadcast_to(u, x.shape[:-1])
     return Trajectory(t=t, u=u, x=x, output_matrix=plant_output_matrix(plant, params),
                       state_names=plant.state_names, output_names=plant.output_names)
+
+
+def simulate_reduce(
+    params: Params,
+    u: ArrayLike,
+    reduce: Callable[[Array], Any],
+    *,
+    dt: float,
+    x0: ArrayLike | None = None,
+    outputs: Sequence[str] | None = None,
+    method: str = "zoh",
+    plant: str | Plant | None = None,
+    rtol: float = DEFAULT_TOLERANCES.rtol,
+    atol: float = DEFAULT_TOLERANCES.atol,
+    max_steps: int = DEFAULT_TOLERANCES.max_steps,
+    coulomb_smoothing: float = COULOMB_SMOOTHING,
+    autodiff: str = "reverse",
+) -> Any:
+    """``reduce`` of each simulated trajectory's outputs, without the batch's states.
+
+    For Monte Carlo studies that need a few numbers per trajectory (a loss, a peak, a
+    settling time): ``reduce(y)`` maps one trajectory's outputs y (N, p) — the plant's
+    outputs named in ``outputs`` (default all of ``plant.output_names``, in that order) —
+    to a pytree of arrays; it is called under ``jax.vmap``, so it must be a JAX function.
+    The result is that pytree with the batch axes (batch...) of :func:`simulate` in front of
+    each leaf. The batch runs in chunks of a few hundred trajectories whose outputs stay in
+    cache; ``"zoh"`` never forms the states at all (its blocked product is (n + L) × (L·p)
+    rather than (L·n) wide), so it is about 2–4× faster than :func:`simulate` plus the same
+    reduction at B = 1024 (``experiments/bench_simulate.py``). The other arguments, the
+    failure handling and the derivatives are those of :func:`simulate`. Jitted, with
+    ``reduce`` part of the compiled program's key: pass the same function object to reuse it.
+    """
+    if not callable(reduce):
+        raise ArgumentError(f"reduce must be a function of the outputs (N, p), got {reduce!r}",
+                            argument="reduce")
+    plant, u, x0 = _checked_inputs(params, u, x0, dt=dt, method=method, plant=plant,
+                                   autodiff=autodiff)
+    names = plant.output_names if outputs is None else tuple(outputs)
+    unknown = [name for name in names if name not in plant.output_names]
+    if unknown or not names:
+        raise ArgumentError(f"outputs must name some of {', '.join(plant.output_names)} for "
+                            f"plant {plant.spec}, got {list(names)}", argument="outputs")
+    _, result, status = _simulate(
+        params, u, x0, dt, plant=plant, method=method, rtol=rtol, atol=atol,
+        max_steps=max_steps, coulomb_smoothing=coulomb_smoothing, autodiff=autodiff,
+        reduce=reduce, outputs=tuple(plant.output_names.index(name) for name in names))
+    return _raise_on_failure(result, status, max_steps)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -145,7 +145,9 @@ def test_gradients_in_the_new_parameters_match_finite_differences(method):
 
     grad = np.asarray(jax.grad(loss)(jnp.asarray(values)))
     for i in range(len(names)):
-        h = 1e-5 * max(abs(values[i]), 1e-3)
+        # 1e-4: the loss carries ~1e-14 relative rounding noise from the stiff second
+        # mode's matrix exponential, which a smaller step would amplify past the tolerance
+        h = 1e-4 * max(abs(values[i]), 1e-3)
         up, down = values.copy(), values.copy()
         up[i] += h
         down[i] -= h

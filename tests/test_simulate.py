@@ -45,6 +45,24 @@ def test_zoh_matrices_quanser2010():
     np.testing.assert_allclose(bd, exact[:4, 4], rtol=1e-12, atol=1e-16)
 
 
+@pytest.mark.parametrize("scale", [0.0, 1e-3, 0.3, 3.0, 30.0])
+def test_batched_expm_matches_scipy_and_jax_gradients(scale):
+    from sysid.zoh import expm
+
+    rng = np.random.default_rng(7)
+    m = rng.standard_normal((40, 6, 6)) * scale
+    exact = np.stack([scipy.linalg.expm(a) for a in m])
+    got = np.asarray(expm(m))
+    # relative to each matrix's largest entry; scaling and squaring loses ~‖M‖ ε
+    error = np.abs(got - exact).max((1, 2)) / np.abs(exact).max((1, 2))
+    assert error.max() < 1e-15 * max(1.0, 40 * scale**2)
+    direction = rng.standard_normal((6, 6))
+    ours = jax.jvp(lambda a: expm(a), (jnp.asarray(m[0]),), (jnp.asarray(direction),))[1]
+    theirs = jax.jvp(jax.scipy.linalg.expm, (jnp.asarray(m[0]),), (jnp.asarray(direction),))[1]
+    np.testing.assert_allclose(ours, theirs, rtol=1e-10, atol=1e-12 * np.abs(theirs).max())
+    assert np.all(np.isnan(np.asarray(expm(np.full((2, 2), 1e12)))))  # past the squarings
+
+
 # MODEL.md's small α and α̇ entries are off by up to 5e-10 absolute (an expm loop and a
 # DOP853 solve at rtol 1e-13 both give α̇ = 8.0023398e-5), hence atol = 1e-9 beside rtol.
 STEP_AT_2S = [3.5263035, 5.3408199e-6, 1.8210440, 8.0023914e-5]

@@ -13,7 +13,7 @@ from ..limits import MAX_GRID_PLANTS
 from ..model import least_damped_pair, linear_model
 from ..params import PARAM_NAMES, Params
 from ..plants import FlexLink, Plant, get_plant
-from ..simulate import discretize
+from ..zoh import discretize
 from ._loop import _is_real
 
 

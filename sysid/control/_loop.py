@@ -25,9 +25,10 @@ from ..params import Params
 from ..plants import FLEXJOINT, Plant, get_plant
 from ..shaping import shape_command
 from ..simulate import METHODS as SIMULATION_METHODS
-from ..simulate import SimulationError, check_dt, discretize
+from ..simulate import SimulationError, check_dt
 from ..stepper import adaptive_step, tsit5_step
 from ..tolerances import LOOP_TOLERANCES
+from ..zoh import discretize
 
 METHODS = SIMULATION_METHODS
 VELOCITIES = ("exact", "filtered")
