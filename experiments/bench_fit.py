@@ -247,7 +247,8 @@ def coverage(samples: int, count: int) -> dict:
 
 def batch_speed(samples: int, count: int) -> dict:
     """``count`` datasets fitted by one ``sysid.fit_batch`` against a Python loop of warm
-    single fits (defaults, and without the Adam warm start as the batch does), same run."""
+    single fits (defaults, as the batch: no Adam warm start; and with 30 Adam steps first),
+    same run."""
     truth = sysid.load_params("quanser2010")
     records = [dataset(samples, noise=1e-3, seed=2000 + seed, quantize=False)[1]
                for seed in range(count)]
@@ -257,7 +258,7 @@ def batch_speed(samples: int, count: int) -> dict:
     sysid.fit_batch(records, start, free=FREE)
     batch = time.perf_counter() - t0
     loops = {}
-    for label, options in (("default", {}), ("no Adam warm start", {"warm_start_steps": 0})):
+    for label, options in (("default", {}), ("30 Adam steps first", {"warm_start_steps": 30})):
         sysid.fit(records[0], start, free=FREE, **options)  # compile
         t0 = time.perf_counter()
         for record in records:
@@ -288,8 +289,8 @@ def main() -> int:
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
           f"record {samples} samples at {DT * 1e3:g} ms")
     rows = {"sysid zoh": bench_sysid(truth, record, "zoh"),
-            "sysid zoh, no Adam warm start": bench_sysid(truth, record, "zoh",
-                                                         warm_start_steps=0),
+            "sysid zoh, 30 Adam steps first": bench_sysid(truth, record, "zoh",
+                                                          warm_start_steps=30),
             "sysid ode": bench_sysid(truth, record, "ode"),
             "scipy least_squares (lm) + numpy ZOH": bench_scipy_lm(truth, record),
             "scipy least_squares + solve_ivp": bench_scipy(truth, record)}

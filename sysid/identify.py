@@ -4,8 +4,9 @@
 a linear scale with a lower bound 0 for Beq, Bl and Tc, and inside optional bounds by
 projection) and each record's initial state,
 from one or several records sharing the parameters. It minimises the per-channel normalised
-output error of θ and α: a short optax Adam warm start, then Levenberg–Marquardt on the exact
-Jacobian (forward-mode autodiff through the simulator), stopping on convergence.
+output error of θ and α: Levenberg–Marquardt on the exact Jacobian (forward-mode autodiff
+through the simulator), stopping on convergence, after a short optax Adam warm start for
+the nonlinear model.
 
 Long or drifting records can be cut into segments (multiple shooting): each segment starts
 from its own estimated state, simulated as one batch, and a weighted continuity residual ties
@@ -73,7 +74,7 @@ def fit(
     segment_duration: float | None = None,
     continuity_weight: float = 100.0,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
-    warm_start_steps: int = 30,
+    warm_start_steps: int | None = None,
     learning_rate: float = 0.01,
     max_iterations: int = 100,
     tolerance: float = 1e-10,
@@ -103,6 +104,13 @@ def fit(
       to ``(lower, upper)`` in SI units (None for no bound). ``ties`` maps a parameter to
       the free one it must equal (``{"Kt": "Km"}``: one unknown for both; the tied one is
       not free and follows it, also in the result).
+    - ``warm_start_steps`` Adam steps (rate ``learning_rate``) precede Levenberg–Marquardt.
+      None (default): :data:`ODE_WARM_START_STEPS` for ``method="ode"``, where friction
+      makes the loss rough (on the second rig's unit 7 log a Coulomb fit ends at loss 225
+      without, 216 after 10 steps, 197 after 20 or 30); for ``"zoh"`` LM alone, and again
+      after that many Adam steps only where LM does not converge or a channel's FIT ends
+      below ``min_fit_percent``, keeping the lower loss (from 120 random starts ×0.2–×5 of the
+      truth, LM alone reaches the optimum from 111, Adam first from 112, this from 113).
     - ``estimate_x0`` (default) adds each record's initial state (the plant's n states) to
       the unknowns; with ``False`` the record starts at rest at its first measured values,
       whose noise then biases the fit.
@@ -206,25 +214,46 @@ def fit(
     current, r = objective.cost(z)
     if r is None:
         raise FitError("the starting parameters cannot be simulated (non-finite states)")
-    if warm_start_steps > 0:
-        z, current, r = _warm_start(objective, z, current, steps=warm_start_steps,
-                                    learning_rate=learning_rate, progress=progress)
-    z, current, r, iterations, converged = _levenberg_marquardt(
-        objective, z, current, r, n_free=len(free), max_iterations=max_iterations,
-        tolerance=tolerance, progress=progress)
-    if not math.isfinite(current):
-        raise FitError("the fit diverged (non-finite loss)")
+    # the linear fit starts with LM alone and retries after the warm start only where LM
+    # stalls or ends on a poor fit (a far start's local minimum); the nonlinear one always
+    # warms up
+    retry_warm = warm_start_steps is None and method != "ode"
+    if warm_start_steps is None:
+        warm_start_steps = ODE_WARM_START_STEPS if method == "ode" else 0
 
-    try:
-        result = _summarise(z, r, current, np.asarray(objective.linearize(z)[0]),
-                            objective.unpack,
-                            segs=segs, free=free, coordinates=coordinates, method=method,
-                            plant=plant, coulomb_smoothing=coulomb_smoothing,
-                            iterations=iterations,
-                            converged=converged,
-                            identifiability_tolerance=identifiability_tolerance, ci=ci)
-    except ParamsError as err:  # e.g. an exp() that overflowed to inf
-        raise FitError(f"the fit ended outside the physical laws: {err}") from None
+    def descend(steps):
+        point, loss, residuals = z, current, r
+        if steps > 0:
+            point, loss, residuals = _warm_start(objective, point, loss, steps=steps,
+                                                 learning_rate=learning_rate,
+                                                 progress=progress)
+        point, loss, residuals, iterations, converged = _levenberg_marquardt(
+            objective, point, loss, residuals, n_free=len(free),
+            max_iterations=max_iterations, tolerance=tolerance, progress=progress)
+        if not math.isfinite(loss):
+            raise FitError("the fit diverged (non-finite loss)")
+        return point, loss, residuals, iterations, converged
+
+    def summarise(point, loss, residuals, iterations, converged):
+        try:
+            return _summarise(point, residuals, loss, np.asarray(objective.linearize(point)[0]),
+                              objective.unpack, segs=segs, free=free,
+                              coordinates=coordinates, method=method, plant=plant,
+                              coulomb_smoothing=coulomb_smoothing, iterations=iterations,
+                              converged=converged,
+                              identifiability_tolerance=identifiability_tolerance, ci=ci)
+        except ParamsError as err:  # e.g. an exp() that overflowed to inf
+            raise FitError(f"the fit ended outside the physical laws: {err}") from None
+
+    descent = descend(warm_start_steps)
+    result = summarise(*descent)
+    if retry_warm and (not result.converged or any(
+            not value >= min_fit_percent for fits in result.fit_percent
+            for value in fits.values())):
+        retried = descend(ODE_WARM_START_STEPS)
+        if retried[1] < descent[1]:
+            descent, result = retried, summarise(*retried)
+    z = descent[0]
     if ci == "bootstrap":
         rows = [plant.output_names.index(name) for name in plant.measured]
         fitted = [np.asarray(plant.outputs(result.params, x))[:, rows].T
@@ -308,6 +337,10 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
     for seg in segs:
         z0.append((seg.starts[1:] if first_fixed else seg.starts).ravel())
     return objective, put(np.concatenate(z0))
+
+
+ODE_WARM_START_STEPS = 30
+"""Adam steps before LM in a nonlinear (``method="ode"``) fit by default."""
 
 
 def _warm_start(objective: _Objective, z, current: float, *, steps: int,

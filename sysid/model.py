@@ -15,7 +15,10 @@ All functions are pure and broadcast over leading batch axes of the parameter fi
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -145,6 +148,13 @@ def oscillatory_pairs(poles: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     return np.where(found, omega, np.nan), np.where(found, zeta, np.nan)
 
 
+@functools.partial(jax.jit, static_argnames=("plant", "gravity"))
+def _state_matrix(params: Params, *, plant: Plant, gravity: bool) -> Array:
+    """The linear model's A as one compiled call (eagerly, its few dozen small operations
+    cost about 5 ms per call, which every fit pays for its checks)."""
+    return plant.linear_model(params, gravity=gravity).A
+
+
 def modes(params: Params, *, gravity: bool = True, plant: str | Plant | None = None) -> Modes:
     """Poles, the natural frequencies of MODEL.md §3 and the damping of every oscillatory
     pair of ``plant`` (default ``flexjoint``).
@@ -157,7 +167,7 @@ def modes(params: Params, *, gravity: bool = True, plant: str | Plant | None = N
     plant = get_plant(plant)
     check_laws(params, source="modes: params")
     plant.check_params(params, source="modes: params")
-    A = np.asarray(plant.linear_model(params, gravity=gravity).A, dtype=float)
+    A = np.asarray(_state_matrix(params, plant=plant, gravity=gravity), dtype=float)
     if not np.all(np.isfinite(A)):
         raise ParamsError("modes: params: the linear model has non-finite entries (the "
                           "parameter values are too extreme for float arithmetic)",
