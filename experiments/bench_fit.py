@@ -136,11 +136,14 @@ def bench_scipy_lm(truth, record) -> dict:
     y = np.stack([record.theta, record.alpha])
     scale = y.std(axis=1, keepdims=True)
     u = np.asarray(record.u, dtype=float)
+    # MODEL.md's A and B from sysid, compiled once so that each call costs tens of µs (as a
+    # hand-written numpy A would), not the first-call compilation of eager JAX operations
+    linear = jax.jit(lambda p: (sysid.linear_model(p).A, sysid.linear_model(p).B))
 
     def residuals(z):
         params = truth.replace(**{name: math.exp(v) for name, v in zip(FREE, z, strict=True)})
-        model = sysid.linear_model(params)
-        a, b = np.asarray(model.A), np.asarray(model.B).reshape(-1, 1)
+        a, b = (np.asarray(m) for m in linear(params))
+        b = b.reshape(-1, 1)
         block = np.zeros((5, 5))
         block[:4, :4], block[:4, 4:] = a * DT, b * DT
         phi = expm(block)
@@ -154,9 +157,13 @@ def bench_scipy_lm(truth, record) -> dict:
 
     start = start_params(truth)
     z0 = np.log([float(getattr(start, n)) for n in FREE])
-    t0 = time.perf_counter()
-    solution = least_squares(residuals, z0, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    seconds = time.perf_counter() - t0
+    residuals(z0)  # compile the linear model
+    seconds = math.inf
+    for _ in range(3):  # best of 3, as the sysid rows take the best of 5
+        t0 = time.perf_counter()
+        solution = least_squares(residuals, z0, method="lm", xtol=1e-12, ftol=1e-12,
+                                 gtol=1e-12)
+        seconds = min(seconds, time.perf_counter() - t0)
     values = {name: math.exp(v) for name, v in zip(FREE, solution.x, strict=True)}
     return {"seconds": seconds, "compile_seconds": 0.0, "error": worst_error(values, truth),
             "iterations": int(solution.nfev)}
