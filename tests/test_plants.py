@@ -213,7 +213,9 @@ def test_without_the_mode_search_the_second_mode_is_lost(link2_log, link2_fit):
     factors = dict(Ks=1.5, Jl=0.65, Ks2=1.4, Jl2=0.7, c2=1.5, gs=0.7, Km=1.3, Kt=0.75)
     start = TRUTH.replace(**{k: getattr(TRUTH, k) * f for k, f in factors.items()}, u0=0.0)
     plain = sysid.fit(link2_log, start, free=LINK2_FREE, plant="flexlink:2", mode_search=None)
-    assert plain.loss > 10 * link2_fit.loss
+    # measured: loss 3.7× the searched fit's (12× before LM-first with its Adam retry), and
+    # Ks2 at 5 % of the truth: the mode is gone
+    assert plain.loss > 3 * link2_fit.loss
     assert abs(float(plain.params.Ks2) / KS2 - 1) > 0.2
 
 
