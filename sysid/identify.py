@@ -250,8 +250,11 @@ def fit(
     if retry_warm and (not result.converged or any(
             not value >= min_fit_percent for fits in result.fit_percent
             for value in fits.values())):
-        retried = descend(ODE_WARM_START_STEPS)
-        if retried[1] < descent[1]:
+        try:
+            retried = descend(ODE_WARM_START_STEPS)
+        except FitError:  # the retry diverged: the first descent stands
+            retried = None
+        if retried is not None and retried[1] < descent[1]:
             descent, result = retried, summarise(*retried)
     z = descent[0]
     if ci == "bootstrap":
