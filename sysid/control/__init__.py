@@ -31,9 +31,14 @@ Layout:
   :func:`loop_mode` — and :func:`grid_samples`, the parameter grid of a robust design;
 - ``_loss.py``: the differentiable objective of the tuning (limits, the optimisation
   vector, the sampled loop matrix with its delay line, the jitted loss and gradient);
-- ``_tune.py``: :func:`tune`, :class:`TuneResult` and the named steps of the search.
+- ``_tune.py``: :func:`tune`, :class:`TuneResult` and the named steps of the search;
+- ``_bound.py``: :func:`time_bound` and :class:`TimeBound`, the shortest settling time any
+  input within ±vmax reaches on the sampled plant (a linear program), the yardstick every
+  design is measured against.
 """
 
+from ._bound import TimeBound as TimeBound
+from ._bound import time_bound as time_bound
 from ._design import grid_samples as grid_samples
 from ._design import loop_mode as loop_mode
 from ._design import lqr as lqr
