@@ -31,6 +31,11 @@ def test_tune_nominal_json_and_plot(tmp_path, capsys):
                                                       -0.452919], rel=1e-6)
     assert doc["baseline_lqr"]["metrics"]["tip_settling_s"] == pytest.approx(0.374, abs=0.005)
     assert fig.read_bytes()[:4] == b"\x89PNG"
+    # the move's time bound, and the design as a multiple of it
+    assert doc["bound"]["settling_s"] == pytest.approx(0.186) and doc["bound"]["plants"] == 1
+    assert doc["bound_ratio"]["nominal"] == pytest.approx(m["tip_settling_s"] / 0.186)
+    assert doc["bound_ratio"]["worst_case"] is None
+    assert "x the bound" in captured.out
     assert main(["tune", "--params", "quanser2010", "--json", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
 
@@ -38,8 +43,10 @@ def test_tune_nominal_json_and_plot(tmp_path, capsys):
 def test_tune_robust_with_a_fixed_shaper(tmp_path, capsys):
     out = tmp_path / "r.json"
     assert main(["tune", "--params", "quanser2010", "--robust", "Ks=0.2,Jl=0.2",
-                 "--max-overshoot-pct", "2.5", "--shaper", "zv", "--json", str(out)]) == 0
+                 "--max-overshoot-pct", "2.5", "--shaper", "zv", "--no-bound", "--json",
+                 str(out)]) == 0
     doc = json.loads(out.read_text())
+    assert "bound" not in doc
     assert doc["robust"] == {"Ks": 0.2, "Jl": 0.2}
     w = doc["worst_case"]
     assert w["tip_settling_s"] <= 0.50 and w["tip_overshoot_pct"] <= 2.5
@@ -73,6 +80,36 @@ def test_tune_bad_input(args, message, capsys):
 
 
 LINK2 = "Jl2=2.4e-4,Ks2=6.2586,Bl2=1e-5,c2=0.5"  # mode 2 at 6.3 x mode 1 with the hub held
+
+
+def test_bound_nominal_and_without_the_deflection_limit(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    assert main(["bound", "--params", "quanser2010", "--json", str(out)]) == 0
+    assert "bound: 0.186 s over 1 plant(s)" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["settling_s"] == pytest.approx(0.186) and doc["max_alpha_deg"] == pytest.approx(3)
+    assert doc["params"] == "quanser2010" and doc["robust"] is None
+    assert len(doc["u"]) == round(doc["input_horizon_s"] / doc["dt"])
+    assert max(abs(v) for v in doc["u"]) <= 10.0 + 1e-9
+    assert main(["bound", "--params", "quanser2010", "--json", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert main(["bound", "--params", "quanser2010", "--no-alpha-limit", "--json", str(out),
+                 "--force"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["settling_s"] == pytest.approx(0.106) and doc["max_alpha_deg"] is None
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--band-pct", "0"], "--band-pct"), (["--band-pct", "120"], "--band-pct"),
+    (["--input-horizon", "0.001"], "--input-horizon"), (["--robust", "Ks=2"], "fraction"),
+    (["--vmax", "-1"], "--vmax"), (["--set", "u0=1,delay=1", "--dt", "1e-5"], "ceiling"),
+])
+def test_bound_bad_input(args, message, capsys, tmp_path):
+    out = tmp_path / "b.json"
+    assert main(["bound", "--params", "quanser2010", "--json", str(out)] + args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
 
 
 def test_tune_a_two_mode_link(tmp_path, capsys):

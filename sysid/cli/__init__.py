@@ -31,7 +31,7 @@ import numpy as np
 
 import sysid
 
-from . import analyze, certify, compare, demo, fit, params, select, shape, simulate, tune
+from . import analyze, bound, certify, compare, demo, fit, params, select, shape, simulate, tune
 from ._cache import enable_compilation_cache
 from ._common import (
     CommandError,
@@ -44,7 +44,8 @@ from ._common import (
 )
 from .simulate import csv_columns as csv_columns
 
-_COMMANDS = (simulate, fit, select, compare, params, analyze, shape, demo, tune, certify)
+_COMMANDS = (simulate, fit, select, compare, params, analyze, shape, demo, tune, bound,
+             certify)
 
 INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status after each signal (128 + its number, as shells report it)."""

@@ -280,10 +280,12 @@ def max_samples(args: argparse.Namespace) -> float:
     return value
 
 
-def check_work(count: float, *, what: str, argument: str, args: argparse.Namespace) -> None:
+def check_work(count: float, *, what: str, argument: str, args: argparse.Namespace,
+               unit: str = "state samples") -> None:
     """Refuse work past ``--max-samples`` before anything is allocated."""
     try:
-        limits.check_work(count, what=what, argument=argument, limit=max_samples(args))
+        limits.check_work(count, what=what, argument=argument, limit=max_samples(args),
+                          unit=unit)
     except SysidError as err:
         raise CommandError(str(err)) from None
 
@@ -508,3 +510,23 @@ def read_voltage_csv(name: str, n: int) -> np.ndarray:
 
 def finite_or_none(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
+
+
+def grid_spreads(text: str) -> dict[str, float]:
+    """``Ks=0.2,Jl=0.2`` → {"Ks": 0.2, "Jl": 0.2}, each a fraction in (0, 1)."""
+    spreads: dict[str, float] = {}
+    for item in text.split(","):
+        name, sep, value = (part.strip() for part in item.partition("="))
+        if not sep or not name:
+            raise CommandError(f"--robust {text!r}: expected NAME=FRACTION, got {item!r}")
+        if name not in sysid.PARAM_NAMES:
+            raise CommandError(f"--robust {text!r}: unknown parameter {name!r}")
+        try:
+            fraction = float(value)
+        except ValueError:
+            raise CommandError(f"--robust {name}: {value!r} is not a number") from None
+        if not 0 < fraction < 1:
+            raise CommandError(f"--robust {name}: the spread must be a fraction between 0 and "
+                               f"1, got {value}")
+        spreads[name] = fraction
+    return spreads

@@ -11,7 +11,7 @@ import numpy as np
 
 import sysid
 
-from .. import control, limits
+from .. import control
 from ._common import (
     CommandError,
     add_output_options,
@@ -25,6 +25,7 @@ from ._common import (
     max_samples,
     parameters,
 )
+from .bound import add_move_arguments, check_move, describe, grid
 
 
 def register(commands) -> None:
@@ -41,23 +42,11 @@ def register(commands) -> None:
     tun.set_defaults(handler=run, prog=tun.prog)
     add_params_arguments(tun)
     add_plant_argument(tun)
-    tun.add_argument("--step-deg", type=float, default=20.0, metavar="DEG",
-                     help="hub reference step in degrees (default %(default)g)")
-    tun.add_argument("--dt", type=float, default=0.002, metavar="S",
-                     help="controller sample time (default %(default)g s)")
-    tun.add_argument("--vmax", type=float, default=10.0, metavar="VOLTS",
-                     help="voltage limit (default %(default)g V)")
-    tun.add_argument("--robust", metavar="NAME=FRACTION[,NAME=FRACTION]",
-                     help="design for each parameter anywhere within +-FRACTION of its value "
-                     "(the 3^n grid {1-f, 1, 1+f}), e.g. Ks=0.2,Jl=0.2")
+    add_move_arguments(tun)
     tun.add_argument("--shaper", choices=("none", "zv", "zvd", "ei", "robust"), default="none",
                      help="shape the reference: zv/zvd/ei on the LQR loop's oscillatory mode, "
                      "held while K is tuned; robust: a shaper co-designed with K (default "
                      "none)")
-    tun.add_argument("--max-alpha-deg", type=float, default=3.0, metavar="DEG",
-                     help="limit on max |alpha| (default %(default)g deg)")
-    tun.add_argument("--max-overshoot-pct", type=float, default=2.0, metavar="PCT",
-                     help="limit on the tip overshoot (default %(default)g %%)")
     tun.add_argument("--horizon", type=float, default=1.5, metavar="S",
                      help="simulated time after the step (default %(default)g s)")
     tun.add_argument("--tolerance", type=float, default=0.002, metavar="S",
@@ -68,52 +57,23 @@ def register(commands) -> None:
     tun.add_argument("--method", choices=control.METHODS, default="zoh",
                      help="zoh (default): design on the exact ZOH of the linear model; ode: "
                      "on the nonlinear model (gravity, hub Coulomb friction Tc; slower)")
+    tun.add_argument("--no-bound", action="store_true",
+                     help="skip the time bound (sysid bound) the design is measured against")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
     tun.add_argument("--plot", metavar="FILE.png", help="write the closed-loop responses")
     add_output_options(tun)
-
-
-def _spreads(text: str) -> dict[str, float]:
-    """``Ks=0.2,Jl=0.2`` → {"Ks": 0.2, "Jl": 0.2}, each a fraction in (0, 1)."""
-    spreads: dict[str, float] = {}
-    for item in text.split(","):
-        name, sep, value = (part.strip() for part in item.partition("="))
-        if not sep or not name:
-            raise CommandError(f"--robust {text!r}: expected NAME=FRACTION, got {item!r}")
-        if name not in sysid.PARAM_NAMES:
-            raise CommandError(f"--robust {text!r}: unknown parameter {name!r}")
-        try:
-            fraction = float(value)
-        except ValueError:
-            raise CommandError(f"--robust {name}: {value!r} is not a number") from None
-        if not 0 < fraction < 1:
-            raise CommandError(f"--robust {name}: the spread must be a fraction between 0 and "
-                               f"1, got {value}")
-        spreads[name] = fraction
-    return spreads
 
 
 def run(args: argparse.Namespace) -> int:
     from .. import shaping
 
     params, label, plant = parameters(args.params, args.set, plant=args.plant)
-    if not (math.isfinite(args.step_deg) and args.step_deg != 0):
-        raise CommandError(f"--step-deg must be a non-zero, finite number of degrees, got "
-                           f"{args.step_deg:g}")
-    check_positive(args.dt, "--dt", "seconds")
-    check_positive(args.vmax, "--vmax", "volts")
-    check_positive(args.max_alpha_deg, "--max-alpha-deg", "degrees")
-    check_positive(args.max_overshoot_pct, "--max-overshoot-pct", "percent")
+    step, spreads = check_move(args)
     check_positive(args.horizon, "--horizon", "seconds")
     check_positive(args.tolerance, "--tolerance", "seconds")
     if args.horizon < 20 * args.dt:
         raise CommandError(f"--horizon {args.horizon:g} s is shorter than 20 samples of --dt")
-    spreads = _spreads(args.robust) if args.robust else None
     plants = 3 ** len(spreads) if spreads else 1
-    if plants > limits.MAX_GRID_PLANTS:
-        raise CommandError(f"--robust {args.robust}: a grid of 3^{len(spreads)} = {plants} "
-                           f"plants is past the ceiling of {limits.MAX_GRID_PLANTS} (vary at "
-                           f"most {int(math.log(limits.MAX_GRID_PLANTS, 3))} parameters)")
     states = plant.n_states + (0 if args.velocity == "exact"  # + the dirty derivative's
                                else 2 * len(plant.measured))  # filter states
     check_work(args.horizon / args.dt * plants * states, args=args,
@@ -121,10 +81,7 @@ def run(args: argparse.Namespace) -> int:
                what=f"a {args.horizon:g} s loop at {args.dt:g} s over {plants} plant(s)")
     targets, json_path, plot_path = json_and_plot_paths(args, "tune")
 
-    try:
-        samples = control.grid_samples(params, spreads) if spreads else None
-    except sysid.ArgumentError as err:
-        raise CommandError(f"--robust {args.robust}: {err}") from None
+    samples = grid(params, spreads, args.robust)
     k_lqr = control.lqr(params, plant=plant)
     shaper = None
     if args.shaper != "none":
@@ -136,7 +93,6 @@ def run(args: argparse.Namespace) -> int:
         make = {"zv": shaping.zv, "zvd": shaping.zvd, "ei": shaping.ei,
                 "robust": shaping.zv}[args.shaper]
         shaper = make(wn, zeta)
-    step = math.radians(args.step_deg)
 
     def show(report: sysid.Progress) -> None:
         print(f"  {report.message}", file=sys.stderr, flush=True)
@@ -161,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     base_label = "LQR" if shaper is None else "LQR + " + ("zv" if args.shaper == "robust"
                                                           else args.shaper)
     _print_tuning(result, spreads is not None, base_label)
-    document = result.to_dict(params=label, robust=spreads)
+    bound = None if args.no_bound else _bound(result, params, samples, plant, args)
+    document = result.to_dict(params=label, robust=spreads, bound=bound)
     writers = {} if json_path is None else {json_path: json_writer(document)}
     if plot_path is not None:
         from ..plots import plot_closed_loop
@@ -183,6 +140,33 @@ def run(args: argparse.Namespace) -> int:
     if written:
         print("wrote " + " and ".join(written))
     return 0
+
+
+def _bound(result, params, samples, plant, args) -> control.TimeBound | None:
+    """The time bound of the design's move (one input shared by the grid with --robust),
+    printed with the design's settling as a multiple of it; None (said why) when it
+    cannot be computed."""
+    print("  bounding the move by linear programming (--no-bound skips it)", file=sys.stderr,
+          flush=True)
+    try:
+        bound = control.time_bound(
+            params if samples is None else samples, plant=plant, step=result.step,
+            dt=result.dt, vmax=result.vmax, max_overshoot=result.max_overshoot_pct / 100,
+            max_alpha=math.radians(result.max_alpha_deg), max_samples=max_samples(args))
+    except (sysid.ArgumentError, sysid.ShapingError) as err:
+        print(f"  no time bound: {err}")
+        return None
+    print(describe(bound).replace("bound:", "the bound:" if samples is None else
+                                  "the common-input bound:"))
+    for name, metrics in (("tuned", result.metrics), ("tuned, worst", result.worst_case),
+                          ("LQR", result.baseline_metrics),
+                          ("LQR, worst", result.baseline_worst_case)):
+        if metrics is not None and (samples is not None or "worst" not in name):
+            ratio = bound.ratio(float(metrics.tip_settling_s))
+            if math.isfinite(ratio):
+                print(f"  {name}: {float(metrics.tip_settling_s):.4f} s = {ratio:.2f}x the "
+                      "bound")
+    return bound
 
 
 def _print_tuning(result, robust: bool, baseline: str) -> None:

@@ -120,6 +120,15 @@ class _Rows(NamedTuple):
     band: np.ndarray
 
 
+def lp_entries(plants: int, *, dt: float, max_input_horizon: float, tail: float, delay: int,
+               alpha: bool) -> float:
+    """The entries of the largest LP matrix :func:`time_bound` may build (a float, so an
+    absurd request is a number, not an allocation)."""
+    inputs = math.ceil(max_input_horizon / dt)
+    return float(plants) * (4 if alpha else 2) * (inputs + delay + math.ceil(tail / dt)) \
+        * (inputs + 1)
+
+
 def _impulse_responses(ad: np.ndarray, bd: np.ndarray, rows: np.ndarray, length: int
                        ) -> np.ndarray:
     """g (P, R, length) with g[p, i, m] = rows[p, i] · Ad_p^m · Bd_p: the response of
@@ -301,9 +310,8 @@ def time_bound(
     flat, _ = _flatten_params(params, jnp.result_type(float))
     plants = int(jax.tree.leaves(flat)[0].shape[0])
     delay = int(params.delay)
-    longest = math.ceil(max_input_horizon / dt) + delay + math.ceil(tail / dt)
-    check_work(plants * (4 if max_alpha is not None else 2) * float(longest)
-               * (math.ceil(max_input_horizon / dt) + 1),
+    check_work(lp_entries(plants, dt=dt, max_input_horizon=max_input_horizon, tail=tail,
+                          delay=delay, alpha=max_alpha is not None),
                what=f"a time bound over {plants} plant(s) with a {max_input_horizon:g} s input",
                argument="max_input_horizon, tail or dt", limit=max_samples,
                unit="LP matrix entries")

@@ -76,13 +76,17 @@ class TuneResult(NamedTuple):
     max_alpha_deg: float = math.nan
     max_overshoot_pct: float = math.nan
 
-    def to_dict(self, *, params: str | None = None, robust: dict | None = None) -> dict:
+    def to_dict(self, *, params: str | None = None, robust: dict | None = None,
+                bound=None) -> dict:
         """The design as JSON-ready data (what ``sysid tune --json`` writes): the gains and
         the law, the settings, the shaper, the metrics (nominal and worst case) of the
         design and of the LQR baseline, feasibility and the limits. ``params`` labels the
         parameter set and ``robust`` records the grid spreads the samples came from (the
         result knows neither). A plant other than ``flexjoint`` adds ``plant`` (its spec)
-        and ``states`` (the order of K)."""
+        and ``states`` (the order of K). ``bound``, a :class:`~sysid.control.TimeBound` of
+        the same move, adds ``bound`` {settling_s, plants, seconds} and ``bound_ratio``
+        {nominal, worst_case}: each settling time as a multiple of it (null where either is
+        not finite)."""
         from .. import __version__
 
         def metrics(m):
@@ -111,6 +115,15 @@ class TuneResult(NamedTuple):
                        "max_overshoot_pct": self.max_overshoot_pct},
             "params": params, "seconds": self.seconds, "sysid_version": __version__,
         })
+        if bound is not None:
+            def ratio(m):
+                value = None if m is None else bound.ratio(float(m.tip_settling_s))
+                return None if value is None or not math.isfinite(value) else value
+
+            document["bound"] = {key: bound.to_dict()[key]
+                                 for key in ("settling_s", "plants", "seconds")}
+            document["bound_ratio"] = {"nominal": ratio(self.metrics),
+                                       "worst_case": ratio(self.worst_case)}
         return document
 
 
