@@ -13,7 +13,10 @@ Both sides get the same problem, in the same run:
   the fastest 2 % tip settling. sysid: ``control.tune``. Reference: Nelder–Mead from the LQR
   gain on the measured settling time plus quadratic penalties on the constraints (the
   SHAPING.md recipe), on the same jitted sampled loop. Robust: the same over the Ks, Jl ×
-  {0.8, 1, 1.2} grid (overshoot ≤ 2.5 %), minimax.
+  {0.8, 1, 1.2} grid (overshoot ≤ 2.5 %), minimax. Each gain problem also gets its time
+  bound (``control.time_bound``: the shortest settling any input within ±10 V reaches, for
+  the grid one input shared by the nine plants), and every design's settling as a multiple
+  of it.
 
 Times are wall times after a first call that compiles (reported apart).
 
@@ -143,6 +146,11 @@ def gain_rows(quick: bool) -> list[dict]:
     rows = []
     for label, samples, over in (("gains, nominal", None, 2.0),
                                  ("gains, robust 3×3 grid", grid, 2.5)):
+        bound = control.time_bound(q if samples is None else samples,
+                                   max_overshoot=over / 100)
+        rows.append({"problem": label, "tool": "LP time bound (scipy HiGHS)",
+                     "seconds": bound.seconds, "bound_s": bound.settling_s,
+                     "plants": bound.plants})
         tick = time.perf_counter()
         control.tune(q, samples=samples, max_overshoot_pct=over)
         first = time.perf_counter() - tick
@@ -154,7 +162,8 @@ def gain_rows(quick: bool) -> list[dict]:
                      "first_call_seconds": first, "settling_s": float(m.tip_settling_s),
                      "overshoot_pct": float(m.tip_overshoot_pct),
                      "max_alpha_deg": float(m.max_alpha_deg),
-                     "meets": bool(ours.feasible)})
+                     "meets": bool(ours.feasible),
+                     "bound_ratio": bound.ratio(float(m.tip_settling_s))})
         gains, m, nm_seconds, nfev = derivative_free_gains(
             q, samples, max_overshoot=over, max_iter=300 if quick else 2000)
         meets = (math.isfinite(float(m.tip_settling_s)) and m.max_alpha_deg <= 3.0
@@ -162,7 +171,8 @@ def gain_rows(quick: bool) -> list[dict]:
         rows.append({"problem": label, "tool": f"scipy Nelder-Mead ({nfev} loops)",
                      "seconds": nm_seconds, "settling_s": float(m.tip_settling_s),
                      "overshoot_pct": float(m.tip_overshoot_pct),
-                     "max_alpha_deg": float(m.max_alpha_deg), "meets": bool(meets)})
+                     "max_alpha_deg": float(m.max_alpha_deg), "meets": bool(meets),
+                     "bound_ratio": bound.ratio(float(m.tip_settling_s))})
     return rows
 
 
@@ -174,9 +184,14 @@ def main(argv=None) -> int:
     print(f"machine: {platform.processor() or platform.machine()}, jax {jax.__version__}")
     rows = shaper_rows(args.quick) + gain_rows(args.quick)
     for row in rows:
-        quality = (f"worst V {row['worst_v_pct']:.4f} %" if "worst_v_pct" in row else
-                   f"settling {row['settling_s']:.4f} s, overshoot {row['overshoot_pct']:.2f} %"
-                   f", max α {row['max_alpha_deg']:.2f}°, meets: {row['meets']}")
+        if "worst_v_pct" in row:
+            quality = f"worst V {row['worst_v_pct']:.4f} %"
+        elif "bound_s" in row:
+            quality = f"no input settles before {row['bound_s']:.3f} s ({row['plants']} plants)"
+        else:
+            quality = (f"settling {row['settling_s']:.4f} s ({row['bound_ratio']:.2f}× the "
+                       f"bound), overshoot {row['overshoot_pct']:.2f} %, max α "
+                       f"{row['max_alpha_deg']:.2f}°, meets: {row['meets']}")
         print(f"{row['problem']:<26} {row['tool']:<40} {row['seconds']:8.2f} s  {quality}")
     if args.json:
         with open(args.json, "w") as stream:

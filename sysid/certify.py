@@ -94,13 +94,16 @@ class LoopDesign(NamedTuple):
     @classmethod
     def from_dict(cls, document: Mapping[str, Any], *, horizon: float | None = None
                   ) -> LoopDesign:
-        """From a ``sysid tune`` JSON document (its ``K``, ``dt``, ``vmax``, ``shaper``,
-        ``step_deg``, ``velocity``, ``method``, ``plant``, ``horizon``)."""
+        """From a ``sysid tune`` JSON document (its ``K`` and ``Ki`` if any, ``dt``,
+        ``vmax``, ``shaper``, ``step_deg``, ``velocity``, ``method``, ``plant``, ``horizon``)."""
         from .shaping import Shaper
 
         try:
             shaper = document.get("shaper")
-            return cls(gains=tuple(float(v) for v in document["K"]),
+            gains = [float(v) for v in document["K"]]
+            if document.get("Ki") is not None:  # integral action: the last gain
+                gains.append(float(document["Ki"]))
+            return cls(gains=tuple(gains),
                        step_deg=float(document["step_deg"]), dt=float(document["dt"]),
                        vmax=float(document["vmax"]),
                        shaper=None if shaper is None else Shaper.from_dict(shaper),

@@ -33,9 +33,9 @@ def replay(params, bound, seconds=6.0):
     return np.asarray(trajectory.output("tip")), np.asarray(trajectory.output("alpha"))
 
 
-def meets(tip, alpha, settle_index, *, max_alpha=MAX_ALPHA, slack=1e-6):
+def meets(tip, alpha, settle_index, *, max_alpha=MAX_ALPHA, overshoot=0.02, slack=1e-6):
     in_band = np.abs(tip[settle_index:] - STEP) <= 0.02 * STEP + slack
-    return (bool(in_band.all()) and tip.max() <= 1.02 * STEP + slack
+    return (bool(in_band.all()) and tip.max() <= (1 + overshoot) * STEP + slack
             and np.abs(alpha).max() <= max_alpha + slack)
 
 
@@ -97,6 +97,14 @@ def test_the_deflection_limit_costs_time_and_binds(nominal):
     assert meets(tip, alpha, round(free.settling_s / DT), max_alpha=math.inf)
     assert np.abs(alpha).max() > math.radians(3.0)  # the unconstrained move swings further
     assert math.isinf(free.max_alpha) and free.to_dict()["max_alpha_deg"] is None
+
+
+def test_an_overshoot_limit_looser_than_the_band_still_settles_in_the_band(nominal):
+    loose = control.time_bound(Q, max_overshoot=0.05)
+    assert loose.settling_s <= nominal.settling_s
+    tip, alpha = replay(Q, loose)
+    assert meets(tip, alpha, round(loose.settling_s / DT), overshoot=0.05)
+    assert loose.checked_to_s == pytest.approx(4 * loose.horizon_s)
 
 
 def test_sign_and_delay_act_as_the_physics_says(nominal):

@@ -57,6 +57,10 @@ def register(commands) -> None:
     tun.add_argument("--method", choices=control.METHODS, default="zoh",
                      help="zoh (default): design on the exact ZOH of the linear model; ode: "
                      "on the nonlinear model (gravity, hub Coulomb friction Tc; slower)")
+    tun.add_argument("--integral", action="store_true",
+                     help="add integral action on the hub error (gain Ki, anti-windup by "
+                     "conditional integration), tuned with K: for hub friction (--method ode) "
+                     "or a voltage bias")
     tun.add_argument("--no-bound", action="store_true",
                      help="skip the time bound (sysid bound) the design is measured against")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
@@ -109,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
                               max_overshoot_pct=args.max_overshoot_pct,
                               tolerance=args.tolerance, velocity=args.velocity,
                               method=args.method, shaper=shaper,
-                              co_design=args.shaper == "robust", progress=show,
+                              co_design=args.shaper == "robust", integral=args.integral,
+                              progress=show,
                               max_samples=max_samples(args))
     except sysid.SimulationError as err:
         raise CommandError(f"closed-loop simulation failed: {err}", status=1) from None
@@ -170,12 +175,15 @@ def _bound(result, params, samples, plant, args) -> control.TimeBound | None:
 
 
 def _print_tuning(result, robust: bool, baseline: str) -> None:
+    size = len(result.state_names)
+
     def row(name, gains, m):
         settle = (f"{float(m.tip_settling_s):.4f}" if math.isfinite(float(m.tip_settling_s))
                   else "none")
         return (f"  {name:<16}{settle:>11}{float(m.tip_overshoot_pct):>12.2f}"
                 f"{float(m.max_alpha_deg):>12.3f}{float(m.max_voltage):>9.3f}   K = ["
-                + ", ".join(f"{v:.5g}" for v in gains) + "]")
+                + ", ".join(f"{v:.5g}" for v in gains[:size]) + "]"
+                + (f", Ki = {gains[size]:.5g}" if len(gains) > size else ""))
 
     print(f"  {'design':<16}{'settle [s]':>11}{'overshoot %':>12}{'|alpha| deg':>12}"
           f"{'|u| [V]':>9}")

@@ -167,7 +167,7 @@ def _rows(a: np.ndarray, b: np.ndarray, *, vmax: float, band: float, overshoot: 
     tip, tip_bias = a[:, 0] * vmax, b[:, 0]
     blocks = [(tip, 1 + overshoot - tip_bias, False)]
     blocks.append((-tip, -(1 - band) + tip_bias, True))
-    if band > overshoot:
+    if overshoot > band:  # past the settling time the band is the tighter upper limit
         blocks.append((tip, 1 + band - tip_bias, True))
     if has_alpha:
         alpha, alpha_bias = a[:, 1] * vmax / max_alpha, b[:, 1] / max_alpha

@@ -213,9 +213,11 @@ def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, fi
     flat = math.prod(batch)
     n = reference.shape[-1]
     r = jnp.broadcast_to(reference, batch + (n,)).reshape(flat, n).T  # (N, B)
-    k = jnp.broadcast_to(gains, batch + (size,)).reshape(flat, size).T  # (n, B)
     x_start = jnp.broadcast_to(x0, batch + (size,)).reshape(flat, size).T  # (n, B)
     p = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, batch).reshape(flat), params)
+
+    integral = gains.shape[-1] == size + 1  # the last gain multiplies ∫(θ_ref − θ̂) dt
+    k = jnp.broadcast_to(gains, batch + (gains.shape[-1],)).reshape(flat, -1).T  # (n[+1], B)
 
     if method == "zoh":
         ad, bd = _discretize_flat(p, dt, plant)  # (B, n, n), (B, n)
@@ -234,25 +236,35 @@ def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, fi
     hub = plant.hub_position
 
     def sample(carry, r_k):
-        x, z, line = carry  # plant (n, B); filter (m channels, 2 states, B); delay line (d, B)
+        # plant (n, B); filter (m channels, 2 states, B); delay line (d, B); integral (B,)
+        x, z, line, accumulated = carry
         if velocity == "exact":
             estimate = x
         else:
             y = jnp.einsum("bmn,nb->mb", measure, x)
             estimate = plant.state_guess(p, y.T, z[:, 1, :].T).T
             z = jnp.einsum("ij,cjb->cib", fa, z) + fb[None, :, None] * y[:, None, :]
-        u = jnp.clip(_feedback(k, estimate, r_k, hub), -vmax, vmax)
+        raw = _feedback(k[:size], estimate, r_k, hub)
+        if integral:
+            raw = raw + k[size] * accumulated
+            hub_error = r_k - estimate[hub]
+            # conditional integration (anti-windup): hold the integral while the command is
+            # saturated and the error would drive it further into the limit
+            winding = (jnp.abs(raw) > vmax) & (jnp.sign(k[size] * hub_error) == jnp.sign(raw))
+            accumulated = jnp.where(winding, accumulated, accumulated + dt * hub_error)
+        u = jnp.clip(raw, -vmax, vmax)
         if delay:
             applied, line = line[0], jnp.concatenate([line[1:], u[None]])
         else:
             applied = u
         x_next, error = advance(x, applied + bias)
-        return (x_next, z, line), (x.T, u, error)
+        return (x_next, z, line, accumulated), (x.T, u, error)
 
     y_start = jnp.einsum("bmn,nb->mb", measure, x_start)
     z0 = jnp.stack([y_start, jnp.zeros_like(y_start)], 1)
     line0 = jnp.zeros((delay, flat), dtype)
-    _, (states, u, errors) = jax.lax.scan(sample, (x_start, z0, line0), r, unroll=4)
+    carry0 = (x_start, z0, line0, jnp.zeros(flat, dtype))
+    _, (states, u, errors) = jax.lax.scan(sample, carry0, r, unroll=4)
     x = jnp.swapaxes(states, 0, 1).reshape(batch + (n, size))
     u = u.T.reshape(batch + (n,))
     return x, u, jnp.max(errors), jnp.all(jnp.isfinite(x[..., -1, :]))
@@ -290,7 +302,11 @@ def closed_loop(
     """Simulate the sampled, saturated loop u = K (x_ref − x̂) for a hub reference.
 
     ``plant`` is the model structure (default ``"flexjoint"``, n = 4: θ, α, θ̇, α̇);
-    ``gains`` (..., n) is K for its states in ``plant.state_names`` order; ``reference``
+    ``gains`` (..., n) is K for its states in ``plant.state_names`` order, or (..., n + 1)
+    with integral action: the last entry K_i [V/(rad s)] multiplies the integral
+    ξ_k = Σ_{j<k} dt (θ_ref,j − θ̂_j) of the hub error, u_k = clip(K (x_ref,k − x̂_k) +
+    K_i ξ_k), and ξ is held (conditional integration, the anti-windup) on a sample whose
+    unclipped command is past ±vmax with the error pushing it further; ``reference``
     (..., N) the hub reference θ_ref,k [rad] at each sample (shape it before, e.g. with a
     shaper); parameter fields, gains, reference and ``x0`` (..., n) (default 0) broadcast
     over leading batch axes. The plant receives the command ``params.delay`` samples late
@@ -333,9 +349,10 @@ def closed_loop(
         raise ArgumentError(f"reference must have a time axis of at least 2 samples, got shape "
                             f"{reference.shape}", argument="reference")
     gains = jnp.asarray(gains, reference.dtype)
-    if gains.shape[-1:] != (size,):
+    if gains.ndim == 0 or gains.shape[-1] not in (size, size + 1):
         raise ArgumentError(f"gains must have shape (..., {size}) for plant {plant.spec} "
-                            f"(states {', '.join(plant.state_names)}), got {gains.shape}",
+                            f"(states {', '.join(plant.state_names)}), or (..., {size + 1}) "
+                            f"with the integral gain last, got {gains.shape}",
                             argument="gains")
     x0 = jnp.zeros(size, reference.dtype) if x0 is None else jnp.asarray(x0, reference.dtype)
     if x0.shape[-1:] != (size,):

@@ -39,13 +39,26 @@ def _unpack(z, scale, base_shaper, co_design: bool, n_impulses: int):
     return gains, (amplitudes, jnp.concatenate([jnp.zeros(1, gaps.dtype), jnp.cumsum(gaps)]))
 
 
-def _sampled_loop_matrix(ad: Array, bd: Array, gains: Array, delay: int) -> Array:
-    """The sampled closed loop's state matrix (B, n + d, n + d) under u = −K x with the
-    command ``delay`` d samples late: the state [x, b₀ … b_{d−1}] of the plant and the delay
-    line, x⁺ = Ad x + Bd b₀, b_i⁺ = b_{i+1}, b_{d−1}⁺ = −K x (Ad x − Bd K x when d = 0)."""
+def _sampled_loop_matrix(ad: Array, bd: Array, gains: Array, delay: int, *, hub: int = 0,
+                         dt: float = 0.0) -> Array:
+    """The sampled closed loop's state matrix (B, n + d [+ 1], n + d [+ 1]) under u = −K x
+    with the command ``delay`` d samples late: the state [x, b₀ … b_{d−1}] of the plant and
+    the delay line, x⁺ = Ad x + Bd b₀, b_i⁺ = b_{i+1}, b_{d−1}⁺ = −K x (Ad x − Bd K x when
+    d = 0). With n + 1 gains the integral ξ of the hub error is a further state:
+    ξ⁺ = ξ − dt x[hub] and the command adds K_i ξ (``hub``, ``dt`` [s] place it)."""
+    batch, size = bd.shape
+    if gains.shape[-1] == size + 1:
+        # the integral as a plant state: x' = [x, ξ], Ad' = [[Ad, 0], [−dt e_hub, 1]],
+        # Bd' = [Bd, 0] and the gain row [K, −K_i] (u = −K' x')
+        dtype = ad.dtype
+        integrator_row = jnp.zeros(size + 1, dtype).at[hub].set(-dt).at[size].set(1.0)
+        ad = jnp.concatenate([jnp.concatenate([ad, jnp.zeros((batch, size, 1), dtype)], -1),
+                              jnp.broadcast_to(integrator_row, (batch, 1, size + 1))], -2)
+        bd = jnp.concatenate([bd, jnp.zeros((batch, 1), dtype)], -1)
+        gains = jnp.concatenate([gains[:size], -gains[size:]])
+        size += 1
     if not delay:
         return ad - bd[:, :, None] * gains[None, None, :]
-    batch, size = bd.shape
     dtype = ad.dtype
     plant_rows = jnp.concatenate([ad, bd[:, :, None],
                                   jnp.zeros((batch, size, delay - 1), dtype)], -1)
@@ -85,7 +98,8 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
                                       jax.nn.relu(jnp.abs(error) - limits.band) ** 2, 0.0))
         over_term = jnp.sum(jax.nn.relu(error - limits.overshoot) ** 2)
         alpha_term = jnp.sum(jax.nn.relu(jnp.abs(deflection) - limits.alpha) ** 2)
-        closed = _sampled_loop_matrix(ad, bd, gains, design_set.delay)
+        closed = _sampled_loop_matrix(ad, bd, gains, design_set.delay, hub=plant.hub_position,
+                                      dt=dt)
         rho = jnp.max(jnp.abs(jnp.linalg.eigvals(closed)))
         stab_term = jax.nn.relu(rho - limits.rho) ** 2 / dt**2
         tracking = jnp.mean(t * jnp.abs(error)) / (jnp.abs(step) * n * dt)

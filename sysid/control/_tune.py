@@ -34,12 +34,16 @@ from ._loop import (
 )
 from ._loss import _Limits, _tuning_loss, _unpack
 
+INTEGRAL_START_PER_S = 1.0
+"""The integral gain's start as a multiple of the hub gain K_θ [1/s]."""
+
 
 class TuneResult(NamedTuple):
     """The outcome of :func:`tune`.
 
     - ``gains`` (n,): K of u = K (x_ref − x̂) for the states ``state_names`` of ``plant``
-      (its spec); ``shaper``: the co-designed or given shaper (None without one);
+      (its spec), or (n + 1,) with the integral gain K_i last; ``shaper``: the co-designed
+      or given shaper (None without one);
     - ``metrics``: :class:`LoopMetrics` of the nominal parameters on the sampled, saturated
       loop; ``worst_case``: the worst of each over ``samples`` (None without samples), and
       ``sample_metrics`` per sample;
@@ -95,7 +99,11 @@ class TuneResult(NamedTuple):
         def shaper(s):
             return None if s is None else s.to_dict()
 
-        document = {"K": [float(v) for v in self.gains], "law": "u = K (x_ref - x)"}
+        size = len(self.state_names)
+        document = {"K": [float(v) for v in self.gains[:size]], "law": "u = K (x_ref - x)"}
+        if len(self.gains) > size:
+            document.update(Ki=float(self.gains[size]),
+                            law="u = K (x_ref - x) + Ki * sum(dt * (theta_ref - theta))")
         if self.plant != FLEXJOINT.spec:
             document.update(plant=self.plant, states=list(self.state_names))
         document.update({
@@ -141,8 +149,8 @@ class _Problem(NamedTuple):
     samples: Params | None  # the robust set, or None
     design_set: Params  # the set designed on, every field flattened to (B,) floats
     n: int  # time samples of the horizon
-    k0: np.ndarray  # the starting gains (n_states,)
-    scale: Array  # (n_states,): K = z[:n_states] · scale
+    k0: np.ndarray  # the baseline gains (n_states,)
+    scale: Array  # (n_states [+ 1],): K = z[:len(scale)] · scale, the start at z = 1
     ad: Array  # (B, n_states, n_states) ZOH matrices of the design set
     bd: Array  # (B, n_states)
     limits: _Limits
@@ -195,7 +203,7 @@ def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, to
 def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
                     init: ArrayLike | None, *, step, dt, vmax, horizon, settle_band,
                     max_alpha_deg, max_overshoot_pct, stability_margin, velocity, method,
-                    design_substeps, max_samples) -> _Problem:
+                    design_substeps, max_samples, integral=False) -> _Problem:
     """Build the problem: the design set flattened, the horizon's sample count (refused past
     ``max_samples`` state samples), the starting gains and their scale, the design set's
     ZOH matrices and the constraint limits (with their 5 % margin)."""
@@ -208,10 +216,13 @@ def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
     n = _samples(horizon, dt, name="horizon", per_sample=plant.n_states * plants,
                  max_samples=max_samples, what=f"a tuning loop over {plants} plant(s)")
     k0 = lqr(params, plant=plant) if init is None else _gain_vector(init, plant, "init")
+    scale = np.where(np.abs(k0) > 1e-6, k0, 1.0)
+    if integral:  # start K_i at K_θ · 1 s⁻¹: an integral time of a second
+        scale = np.append(scale, k0[plant.hub_position] * INTEGRAL_START_PER_S)
     ad, bd = _discretize_flat(design_set, dt, plant)
     return _Problem(
         plant=plant, params=params, samples=samples, design_set=design_set, n=n, k0=k0,
-        scale=jnp.asarray(np.where(np.abs(k0) > 1e-6, k0, 1.0)), ad=ad, bd=bd,
+        scale=jnp.asarray(scale), ad=ad, bd=bd,
         limits=_Limits(band=0.95 * settle_band * abs(step),
                        overshoot=0.95 * max_overshoot_pct / 100 * abs(step),
                        alpha=math.radians(0.99 * max_alpha_deg),
@@ -329,7 +340,7 @@ def _co_design(problem: _Problem, shaper, tally: _Tally, **search):
     """Gains and shaper optimised together from two starts — the given shaper with the
     starting gains, and a nearly transparent copy with the gains tuned alone — the faster
     feasible one kept (so the co-design is never worse than tuning K alone)."""
-    ones = np.ones(problem.plant.n_states)
+    ones = np.ones(problem.scale.shape[0])
     (k_alone, _), _ = _lower_the_target(problem, ones, None, False, tally, **search)
     runs = [_lower_the_target(problem, _shaper_start(ones, shaper), shaper, True, tally,
                               **search),
@@ -385,6 +396,7 @@ def tune(
     init: ArrayLike | None = None,
     shaper=None,
     co_design: bool = False,
+    integral: bool = False,
     max_rounds: int = 24,
     tolerance: float = 0.002,
     progress: ProgressCallback | None = None,
@@ -420,6 +432,12 @@ def tune(
     shaper with the initial gains, and a nearly transparent copy of it with the gains tuned
     without a shaper — so the co-design is never worse than tuning K alone.
 
+    With ``integral`` the law adds integral action on the hub error (the last of n + 1
+    gains, K_i [V/(rad s)], with conditional-integration anti-windup; :func:`closed_loop`),
+    started at K_θ·1 s⁻¹ and tuned with K; the stability margin then covers the
+    integrator's pole too. It matters where the plant resists a constant offset, e.g. hub
+    Coulomb friction (``method="ode"``) or a voltage bias; the baseline stays LQR without it.
+
     ``progress`` receives a :class:`~sysid.progress.Progress` after each solve (task
     ``"tune"``, stage ``"target"``, ``iteration`` the solve's number, ``loss`` the solve's
     final objective, ``detail`` {target [s], met, settling [s] (measured, NaN if it does
@@ -439,11 +457,12 @@ def tune(
                               max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct,
                               stability_margin=stability_margin, velocity=velocity,
                               method=method, design_substeps=design_substeps,
-                              max_samples=max_samples)
+                              max_samples=max_samples, integral=bool(integral))
     tally = _Tally()
     search = dict(max_rounds=max_rounds, tolerance=tolerance, progress=progress)
     if shaper is None or not co_design:
-        (gains, impulses), best = _lower_the_target(problem, np.ones(plant.n_states), shaper,
+        (gains, impulses), best = _lower_the_target(problem, np.ones(problem.scale.shape[0]),
+                                                    shaper,
                                                     False, tally, **search)
     else:
         (gains, impulses), best = _co_design(problem, shaper, tally, **search)
