@@ -90,20 +90,24 @@ class LoopDesign(NamedTuple):
     method: str = "zoh"
     plant: str = "flexjoint"
     horizon: float = 1.5
+    integral_zone: float = math.inf  # rad: where the integral (a last gain Ki) runs
 
     @classmethod
     def from_dict(cls, document: Mapping[str, Any], *, horizon: float | None = None
                   ) -> LoopDesign:
-        """From a ``sysid tune`` JSON document (its ``K`` and ``Ki`` if any, ``dt``,
-        ``vmax``, ``shaper``, ``step_deg``, ``velocity``, ``method``, ``plant``, ``horizon``)."""
+        """From a ``sysid tune`` JSON document (its ``K``, and ``Ki`` with
+        ``integral_zone_deg`` if any, ``dt``, ``vmax``, ``shaper``, ``step_deg``,
+        ``velocity``, ``method``, ``plant``, ``horizon``)."""
         from .shaping import Shaper
 
         try:
             shaper = document.get("shaper")
             gains = [float(v) for v in document["K"]]
+            zone = math.inf
             if document.get("Ki") is not None:  # integral action: the last gain
                 gains.append(float(document["Ki"]))
-            return cls(gains=tuple(gains),
+                zone = math.radians(float(document.get("integral_zone_deg", math.inf)))
+            return cls(gains=tuple(gains), integral_zone=zone,
                        step_deg=float(document["step_deg"]), dt=float(document["dt"]),
                        vmax=float(document["vmax"]),
                        shaper=None if shaper is None else Shaper.from_dict(shaper),
@@ -286,7 +290,8 @@ def _loop_evaluator(design: LoopDesign, plant, max_samples: float):
 
     def evaluate(params):
         loop = closed_loop(params, gains, reference, plant=plant, dt=design.dt,
-                           vmax=design.vmax, method=design.method, velocity=design.velocity)
+                           vmax=design.vmax, method=design.method, velocity=design.velocity,
+                           integral_zone=design.integral_zone)
         m = loop_metrics(loop)
         settling = np.where(np.isnan(m.tip_settling_s), np.inf, m.tip_settling_s)
         return np.stack([settling, m.tip_overshoot_pct, m.max_alpha_deg, m.max_voltage], -1)

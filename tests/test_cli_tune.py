@@ -82,6 +82,20 @@ def test_tune_bad_input(args, message, capsys):
 LINK2 = "Jl2=2.4e-4,Ks2=6.2586,Bl2=1e-5,c2=0.5"  # mode 2 at 6.3 x mode 1 with the hub held
 
 
+def test_tune_with_integral_action_writes_its_gain_and_zone(tmp_path, capsys):
+    out = tmp_path / "i.json"
+    assert main(["tune", "--params", "quanser2010", "--set", "u0=0.5", "--integral",
+                 "--integral-zone-deg", "2", "--tolerance", "0.05", "--no-bound", "--json",
+                 str(out)]) == 0
+    assert "Ki = " in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert len(doc["K"]) == 4 and doc["Ki"] > 0 and doc["integral_zone_deg"] == 2.0
+    assert "Ki" in doc["law"] and doc["feasible"]
+    assert main(["tune", "--params", "quanser2010", "--integral", "--integral-zone-deg", "0",
+                 "--json", str(tmp_path / "j.json")]) == 2
+    assert "--integral-zone-deg" in capsys.readouterr().err
+
+
 def test_bound_nominal_and_without_the_deflection_limit(tmp_path, capsys):
     out = tmp_path / "b.json"
     assert main(["bound", "--params", "quanser2010", "--json", str(out)]) == 0

@@ -475,3 +475,80 @@ def test_the_stability_constraint_sees_the_delay_line():
     # two samples of delay cost the LQR loop damping: its slowest pole moves out
     prompt = np.asarray(_sampled_loop_matrix(ad[None], bd[None], jnp.asarray(k), 0))[0]
     assert np.max(np.abs(np.linalg.eigvals(m))) > np.max(np.abs(np.linalg.eigvals(prompt)))
+
+
+# --- integral action ---------------------------------------------------------------------------
+
+
+def integral_reference_loop(params, gains, reference, *, dt, vmax, zone):
+    """The law with integral action written out sample by sample: u = clip(K (x_ref − x) +
+    Ki ξ), ξ += dt e unless saturated with e pushing further or |e| > zone."""
+    ad, bd = (np.asarray(m) for m in sysid.discretize(params, dt))
+    k, ki = np.asarray(gains[:4]), float(gains[4])
+    x, xi, us, xs = np.zeros(4), 0.0, [], []
+    for r in np.asarray(reference):
+        xs.append(x)
+        raw = k[0] * (r - x[0]) - k[1:] @ x[1:] + ki * xi
+        e = r - x[0]
+        if not ((abs(raw) > vmax and np.sign(ki * e) == np.sign(raw)) or abs(e) > zone):
+            xi += dt * e
+        u = float(np.clip(raw, -vmax, vmax))
+        us.append(u)
+        x = ad @ x + bd * (u + float(params.u0))
+    return np.array(xs), np.array(us)
+
+
+@pytest.mark.parametrize("vmax, zone", [(10.0, math.inf), (2.0, math.inf), (10.0, 0.02)])
+def test_integral_action_matches_the_law_written_out(vmax, zone):
+    biased = Q.replace(u0=0.5)
+    gains = np.append(K_LQR, 2.0 * K_LQR[0])
+    reference = control.step_reference(STEP, 2.0, DT)
+    loop = control.closed_loop(biased, gains, reference, vmax=vmax, integral_zone=zone)
+    x, u = integral_reference_loop(biased, gains, reference, dt=DT, vmax=vmax, zone=zone)
+    np.testing.assert_allclose(np.asarray(loop.u), u, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(loop.x), x, atol=1e-12)
+    if vmax == 2.0:
+        assert np.abs(u).max() == pytest.approx(2.0)  # saturated, so the anti-windup acted
+
+
+def test_integral_action_removes_the_offset_a_bias_leaves():
+    biased = Q.replace(u0=0.5)
+    reference = control.step_reference(STEP, 3.0, DT)
+    plain = control.closed_loop(biased, K_LQR, reference)
+    offset = math.degrees(float(plain.tip[-1]) - STEP)
+    assert offset > 1.0  # full-state feedback alone: 0.5 V of bias holds the hub 2° off
+    design = control.tune(biased, integral=True)
+    assert design.feasible and design.gains.size == 5
+    assert float(design.metrics.tip_settling_s) <= 0.3
+    loop = control.closed_loop(biased, design.gains, reference)
+    assert abs(math.degrees(float(loop.tip[-1]) - STEP)) < 0.01
+    document = design.to_dict()
+    assert document["Ki"] == pytest.approx(design.gains[4]) and len(document["K"]) == 4
+    assert document["integral_zone_deg"] == pytest.approx(1.0)
+    from sysid.certify import LoopDesign
+
+    replayed = LoopDesign.from_dict(document)
+    assert replayed.gains == tuple(design.gains)
+    assert replayed.integral_zone == pytest.approx(math.radians(1.0))
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_the_stability_constraint_sees_the_integrator(delay):
+    ad, bd = (np.asarray(m) for m in sysid.discretize(Q, DT))
+    gains = np.append(K_LQR, 5.0)
+    # the augmented loop written independently: [x, line, ξ] with ξ⁺ = ξ − dt θ
+    n = 4 + delay + 1
+    m = np.zeros((n, n))
+    command = np.concatenate([-K_LQR, np.zeros(delay), [5.0]])
+    if delay:
+        m[:4, :4], m[:4, 4] = ad, bd
+        for i in range(delay - 1):
+            m[4 + i, 5 + i] = 1.0
+        m[3 + delay] = command
+    else:
+        m[:4] = np.concatenate([ad, np.zeros((4, 1))], 1) + np.outer(bd, command)
+    m[-1, 0], m[-1, -1] = -DT, 1.0
+    ours = np.asarray(_sampled_loop_matrix(jnp.asarray(ad)[None], jnp.asarray(bd)[None],
+                                           jnp.asarray(gains), delay, hub=0, dt=DT))[0]
+    expected = np.sort_complex(np.linalg.eigvals(m))
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(ours)), expected, atol=1e-9)

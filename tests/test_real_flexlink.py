@@ -55,3 +55,35 @@ def test_the_two_mode_link_is_chosen_and_holds_90_percent_on_held_out_data(selec
 def test_missing_folder_is_skipped_cleanly(tmp_path, capsys):
     assert real_flexlink.main(["--data", str(tmp_path / "absent")]) == 0
     assert "skipped" in capsys.readouterr().out
+
+
+@needs_log
+def test_integral_action_tuned_on_the_fitted_rig_settles_within_a_quarter_degree():
+    """Issue 17's real-rig target: the one-mode model fitted on the log's first half (the
+    nonlinear model with hub Coulomb friction), tuned with the friction, the 50 Hz dirty
+    derivative and integral action in the loop: within ±0.25° of 20° by 0.5 s, and no
+    limit cycle over 3 s."""
+    import math
+
+    import numpy as np
+
+    import sysid
+    from sysid import control
+
+    first, _ = real_flexlink.halves(sysid.load_quanser_flexlink(RIG))
+    rig = sysid.fit(first, real_flexlink.starting_parameters(), free=("Ks", "Jl", "Km", "Kt",
+                                                                      "Tc"), method="ode").params
+    assert float(rig.Tc) > 0.01  # the friction the integral has to push through
+    step = math.radians(20.0)
+    design = control.tune(rig, method="ode", velocity="filtered", settle_band=0.25 / 20,
+                          integral=True)
+    assert design.feasible and design.gains.size == 5
+    loop = control.closed_loop(rig, design.gains, control.step_reference(step, 3.0, 0.002),
+                               method="ode", velocity="filtered")
+    tip = np.degrees(np.asarray(loop.tip))
+    t = np.asarray(loop.t)
+    outside = np.flatnonzero(np.abs(tip - 20.0) > 0.25)
+    assert t[outside[-1] + 1] <= 0.5
+    last = t >= 2.0  # the final second: at rest, not hunting around the target
+    assert np.ptp(tip[last]) < 0.05 and np.ptp(np.asarray(loop.u)[last]) < 0.1
+    assert (tip.max() - 20.0) / 20.0 <= 0.02

@@ -60,7 +60,10 @@ def register(commands) -> None:
     tun.add_argument("--integral", action="store_true",
                      help="add integral action on the hub error (gain Ki, anti-windup by "
                      "conditional integration), tuned with K: for hub friction (--method ode) "
-                     "or a voltage bias")
+                     "or a voltage bias); it runs within --integral-zone-deg of the reference")
+    tun.add_argument("--integral-zone-deg", type=float, default=1.0, metavar="DEG",
+                     help="with --integral: the hub error within which the integral runs "
+                     "(default %(default)g deg)")
     tun.add_argument("--no-bound", action="store_true",
                      help="skip the time bound (sysid bound) the design is measured against")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
@@ -74,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     params, label, plant = parameters(args.params, args.set, plant=args.plant)
     step, spreads = check_move(args)
     check_positive(args.horizon, "--horizon", "seconds")
+    check_positive(args.integral_zone_deg, "--integral-zone-deg", "degrees")
     check_positive(args.tolerance, "--tolerance", "seconds")
     if args.horizon < 20 * args.dt:
         raise CommandError(f"--horizon {args.horizon:g} s is shorter than 20 samples of --dt")
@@ -114,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
                               tolerance=args.tolerance, velocity=args.velocity,
                               method=args.method, shaper=shaper,
                               co_design=args.shaper == "robust", integral=args.integral,
+                              integral_zone=math.radians(args.integral_zone_deg),
                               progress=show,
                               max_samples=max_samples(args))
     except sysid.SimulationError as err:
@@ -135,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
                 control.step_reference(step, args.horizon, args.dt, shaper=sh,
                                        max_samples=max_samples(args), plant=plant),
                 plant=plant, dt=args.dt, vmax=args.vmax, velocity=args.velocity,
-                method=args.method)
+                method=args.method, integral_zone=result.integral_zone)
             for name, gains, sh in (("LQR", result.baseline_gains, shaper),
                                     ("tuned", result.gains, result.shaper))}
         writers[plot_path] = lambda tmp: plot_closed_loop(

@@ -45,6 +45,7 @@ from ._design import lqr as lqr
 from ._design import lqr_weights as lqr_weights
 from ._design import place as place
 from ._loop import ADAPTIVE as ADAPTIVE
+from ._loop import INTEGRAL_ZONE as INTEGRAL_ZONE
 from ._loop import METHODS as METHODS
 from ._loop import VELOCITIES as VELOCITIES
 from ._loop import ClosedLoop as ClosedLoop

@@ -32,6 +32,8 @@ from ..zoh import discretize
 
 METHODS = SIMULATION_METHODS
 VELOCITIES = ("exact", "filtered")
+INTEGRAL_ZONE = math.radians(1.0)
+"""The default hub error [rad] within which the integral of the law runs (1°)."""
 
 
 def _tip_and_deflection_rows(output_names: tuple[str, ...], hub_position: int,
@@ -198,9 +200,10 @@ def _feedback(gains: Array, estimate: Array, r_k: Array, hub: int) -> Array:
 
 @functools.partial(jax.jit, static_argnames=(
     "plant", "dt", "vmax", "method", "velocity", "filter_hz", "filter_zeta", "substeps", "rtol",
-    "atol", "max_steps", "coulomb_smoothing"))
+    "atol", "max_steps", "coulomb_smoothing", "integral_zone"))
 def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, filter_hz,
-          filter_zeta, substeps, rtol, atol, max_steps, coulomb_smoothing):
+          filter_zeta, substeps, rtol, atol, max_steps, coulomb_smoothing,
+          integral_zone=math.inf):
     """The sampled loop: states (batch..., N, n), commands (batch..., N), the largest step
     error ratio and whether every final state is finite. ``gains`` and ``x0`` (..., n),
     ``reference`` (..., N); the batch is flattened onto the minor axis (state (n, B))."""
@@ -251,7 +254,8 @@ def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, fi
             # conditional integration (anti-windup): hold the integral while the command is
             # saturated and the error would drive it further into the limit
             winding = (jnp.abs(raw) > vmax) & (jnp.sign(k[size] * hub_error) == jnp.sign(raw))
-            accumulated = jnp.where(winding, accumulated, accumulated + dt * hub_error)
+            hold = winding | (jnp.abs(hub_error) > integral_zone)
+            accumulated = jnp.where(hold, accumulated, accumulated + dt * hub_error)
         u = jnp.clip(raw, -vmax, vmax)
         if delay:
             applied, line = line[0], jnp.concatenate([line[1:], u[None]])
@@ -298,6 +302,7 @@ def closed_loop(
     atol: float = LOOP_TOLERANCES.atol,
     max_steps: int = LOOP_TOLERANCES.max_steps,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
+    integral_zone: float = INTEGRAL_ZONE,
 ) -> ClosedLoop:
     """Simulate the sampled, saturated loop u = K (x_ref − x̂) for a hub reference.
 
@@ -306,7 +311,10 @@ def closed_loop(
     with integral action: the last entry K_i [V/(rad s)] multiplies the integral
     ξ_k = Σ_{j<k} dt (θ_ref,j − θ̂_j) of the hub error, u_k = clip(K (x_ref,k − x̂_k) +
     K_i ξ_k), and ξ is held (conditional integration, the anti-windup) on a sample whose
-    unclipped command is past ±vmax with the error pushing it further; ``reference``
+    unclipped command is past ±vmax with the error pushing it further, and while the hub
+    error is larger than ``integral_zone`` [rad] (default 1°; ``math.inf`` integrates
+    always), so the integral removes the offset friction or a bias leaves near the target
+    instead of winding up during the move; ``reference``
     (..., N) the hub reference θ_ref,k [rad] at each sample (shape it before, e.g. with a
     shaper); parameter fields, gains, reference and ``x0`` (..., n) (default 0) broadcast
     over leading batch axes. The plant receives the command ``params.delay`` samples late
@@ -331,6 +339,9 @@ def closed_loop(
         if not (_is_real(value) and math.isfinite(value) and value > 0):
             raise ArgumentError(f"{name} must be a positive number, got {value!r}",
                                 argument=name)
+    if not (_is_real(integral_zone) and integral_zone > 0):
+        raise ArgumentError(f"integral_zone must be a positive number of radians (inf for "
+                            f"always), got {integral_zone!r}", argument="integral_zone")
     if filter_hz >= 0.5 / dt:
         raise ArgumentError(f"filter_hz {filter_hz} must be below the Nyquist frequency "
                             f"{0.5 / dt:g} Hz", argument="filter_hz")
@@ -366,7 +377,8 @@ def closed_loop(
                                     filter_hz=float(filter_hz), filter_zeta=float(filter_zeta),
                                     substeps=count, rtol=float(rtol), atol=float(atol),
                                     max_steps=int(max_steps),
-                                    coulomb_smoothing=float(coulomb_smoothing))
+                                    coulomb_smoothing=float(coulomb_smoothing),
+                                    integral_zone=float(integral_zone))
         if isinstance(error, jax.core.Tracer) or float(error) <= 1.0 or not bool(finite):
             break
     how = "the adaptive solver" if count == ADAPTIVE else f"{count} sub-steps per sample"

@@ -5,6 +5,7 @@ matrix (with its delay line) and the jitted loss with its gradient."""
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -71,9 +72,11 @@ def _sampled_loop_matrix(ad: Array, bd: Array, gains: Array, delay: int, *, hub:
 
 
 @functools.partial(jax.jit, static_argnames=("plant", "n", "dt", "vmax", "velocity",
-                                             "co_design", "n_impulses", "method", "substeps"))
+                                             "co_design", "n_impulses", "method", "substeps",
+                                             "integral_zone"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
-                 plant, n, dt, vmax, velocity, co_design, n_impulses, method, substeps):
+                 plant, n, dt, vmax, velocity, co_design, n_impulses, method, substeps,
+                 integral_zone=math.inf):
     """Squared constraint violations (and a small tracking term) of a design, and its
     gradient; jitted once per static layout so that repeated designs do not recompile."""
 
@@ -86,7 +89,7 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
                            vmax=vmax, method=method, velocity=velocity, filter_hz=50.0,
                            filter_zeta=0.9, substeps=substeps, rtol=LOOP_TOLERANCES.rtol,
                            atol=LOOP_TOLERANCES.atol, max_steps=LOOP_TOLERANCES.max_steps,
-                           coulomb_smoothing=COULOMB_SMOOTHING)
+                           coulomb_smoothing=COULOMB_SMOOTHING, integral_zone=integral_zone)
         tip_row, deflection_row = _tip_and_deflection_rows(
             plant.output_names, plant.hub_position,
             jnp.asarray(plant.output_matrix(design_set), x.dtype))

@@ -22,6 +22,7 @@ from ..progress import Progress, ProgressCallback
 from ..shaping import Shaper
 from ._design import _gain_vector, lqr
 from ._loop import (
+    INTEGRAL_ZONE,
     LoopMetrics,
     _discretize_flat,
     _flatten_params,
@@ -79,6 +80,7 @@ class TuneResult(NamedTuple):
     method: str = "zoh"
     max_alpha_deg: float = math.nan
     max_overshoot_pct: float = math.nan
+    integral_zone: float = math.inf
 
     def to_dict(self, *, params: str | None = None, robust: dict | None = None,
                 bound=None) -> dict:
@@ -103,7 +105,9 @@ class TuneResult(NamedTuple):
         document = {"K": [float(v) for v in self.gains[:size]], "law": "u = K (x_ref - x)"}
         if len(self.gains) > size:
             document.update(Ki=float(self.gains[size]),
-                            law="u = K (x_ref - x) + Ki * sum(dt * (theta_ref - theta))")
+                            integral_zone_deg=math.degrees(self.integral_zone),
+                            law="u = K (x_ref - x) + Ki * sum(dt * (theta_ref - theta)), "
+                                "summed while |theta_ref - theta| <= integral_zone_deg")
         if self.plant != FLEXJOINT.spec:
             document.update(plant=self.plant, states=list(self.state_names))
         document.update({
@@ -163,6 +167,7 @@ class _Problem(NamedTuple):
     velocity: str
     method: str
     substeps: int  # fixed Tsit5 steps per sample in the gradient (1 for zoh)
+    integral_zone: float  # rad, the hub error within which the integral runs
 
 
 class _Tally:
@@ -176,7 +181,8 @@ class _Tally:
 
 def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, tolerance, dt,
                           vmax, settle_band, stability_margin, velocity, method,
-                          design_substeps, co_design, shaper) -> None:
+                          design_substeps, co_design, shaper,
+                          integral_zone=INTEGRAL_ZONE) -> None:
     """Raise :class:`~sysid.ArgumentError` naming the first bad argument of :func:`tune`."""
     if not (_is_real(step) and math.isfinite(step) and step != 0):
         raise ArgumentError(f"step must be a non-zero number of rad, got {step}",
@@ -198,12 +204,16 @@ def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, to
                             argument="design_substeps")
     if co_design and shaper is None:
         raise ArgumentError("co_design needs a starting shaper", argument="shaper")
+    if not (_is_real(integral_zone) and integral_zone > 0):
+        raise ArgumentError(f"integral_zone must be a positive number of radians (inf for "
+                            f"always), got {integral_zone!r}", argument="integral_zone")
 
 
 def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
                     init: ArrayLike | None, *, step, dt, vmax, horizon, settle_band,
                     max_alpha_deg, max_overshoot_pct, stability_margin, velocity, method,
-                    design_substeps, max_samples, integral=False) -> _Problem:
+                    design_substeps, max_samples, integral=False,
+                    integral_zone=INTEGRAL_ZONE) -> _Problem:
     """Build the problem: the design set flattened, the horizon's sample count (refused past
     ``max_samples`` state samples), the starting gains and their scale, the design set's
     ZOH matrices and the constraint limits (with their 5 % margin)."""
@@ -230,7 +240,8 @@ def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
         constraints=dict(max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct),
         step=float(step), dt=float(dt), vmax=float(vmax), horizon=float(horizon),
         settle_band=float(settle_band), velocity=velocity, method=method,
-        substeps=1 if method == "zoh" else design_substeps)
+        substeps=1 if method == "zoh" else design_substeps,
+        integral_zone=float(integral_zone))
 
 
 def _measure(problem: _Problem, gains, shaper, where: Params) -> LoopMetrics:
@@ -238,7 +249,8 @@ def _measure(problem: _Problem, gains, shaper, where: Params) -> LoopMetrics:
     solver (not the fixed steps the gradient goes through)."""
     reference = _step_reference(problem.step, problem.n, problem.dt, shaper)
     loop = closed_loop(where, gains, reference, plant=problem.plant, dt=problem.dt,
-                       vmax=problem.vmax, method=problem.method, velocity=problem.velocity)
+                       vmax=problem.vmax, method=problem.method, velocity=problem.velocity,
+                       integral_zone=problem.integral_zone)
     return loop_metrics(loop, settle_band=problem.settle_band)
 
 
@@ -252,7 +264,8 @@ def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int
             jnp.asarray(z), target, problem.design_set, problem.scale, fixed, problem.step,
             problem.limits, problem.ad, problem.bd, plant=problem.plant, n=problem.n,
             dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, co_design=co_design,
-            n_impulses=n_impulses, method=problem.method, substeps=problem.substeps)
+            n_impulses=n_impulses, method=problem.method, substeps=problem.substeps,
+            integral_zone=problem.integral_zone)
         return float(value), np.asarray(gradient, float)
 
     return objective
@@ -374,7 +387,8 @@ def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best
         plant=problem.plant.spec, state_names=problem.plant.state_names, step=problem.step,
         dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, method=problem.method,
         max_alpha_deg=problem.constraints["max_alpha_deg"],
-        max_overshoot_pct=problem.constraints["max_overshoot_pct"])
+        max_overshoot_pct=problem.constraints["max_overshoot_pct"],
+        integral_zone=problem.integral_zone)
 
 
 def tune(
@@ -397,6 +411,7 @@ def tune(
     shaper=None,
     co_design: bool = False,
     integral: bool = False,
+    integral_zone: float = INTEGRAL_ZONE,
     max_rounds: int = 24,
     tolerance: float = 0.002,
     progress: ProgressCallback | None = None,
@@ -451,13 +466,14 @@ def tune(
                           max_overshoot_pct=max_overshoot_pct, tolerance=tolerance, dt=dt,
                           vmax=vmax, settle_band=settle_band, stability_margin=stability_margin,
                           velocity=velocity, method=method, design_substeps=design_substeps,
-                          co_design=co_design, shaper=shaper)
+                          co_design=co_design, shaper=shaper, integral_zone=integral_zone)
     problem = _tuning_problem(params, samples, plant, init, step=step, dt=dt, vmax=vmax,
                               horizon=horizon, settle_band=settle_band,
                               max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct,
                               stability_margin=stability_margin, velocity=velocity,
                               method=method, design_substeps=design_substeps,
-                              max_samples=max_samples, integral=bool(integral))
+                              max_samples=max_samples, integral=bool(integral),
+                              integral_zone=integral_zone)
     tally = _Tally()
     search = dict(max_rounds=max_rounds, tolerance=tolerance, progress=progress)
     if shaper is None or not co_design:
