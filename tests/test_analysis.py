@@ -359,8 +359,12 @@ def test_flexlink2_response_of_each_output_is_the_state_space_formula():
         _, ref = scipy.signal.freqresp(scipy.signal.StateSpace(A, B, C[k:k + 1], D[k:k + 1]),
                                        w=omega)
         scale = np.max(np.abs(ref))
-        np.testing.assert_allclose(np.asarray(ours.response[:, k]), ref, rtol=1e-7,
-                                   atol=1e-9 * scale, err_msg=name)
+        # scipy evaluates a StateSpace through ss2tf, whose polynomial coefficients for this
+        # lightly damped 6-state plant keep about six digits (it warns BadCoefficients;
+        # scipy 1.17.1 is 1.6e-6 off near the antiresonance): the direct solve above is the
+        # exact reference, scipy a second opinion to its own accuracy
+        np.testing.assert_allclose(np.asarray(ours.response[:, k]), ref, rtol=1e-5,
+                                   atol=1e-8 * scale, err_msg=name)
     # the gauge reads α₁ + c₂ α₂: its response is that combination of the two state responses
     x = np.stack([np.linalg.solve(1j * w * np.eye(6) - A, B)[:, 0] for w in omega])
     np.testing.assert_allclose(np.asarray(ours.response[:, 1]), x[:, 1] + 0.5 * x[:, 2],
