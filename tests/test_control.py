@@ -552,3 +552,45 @@ def test_the_stability_constraint_sees_the_integrator(delay):
                                            jnp.asarray(gains), delay, hub=0, dt=DT))[0]
     expected = np.sort_complex(np.linalg.eigvals(m))
     np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(ours)), expected, atol=1e-9)
+
+
+# --- two degrees of freedom ----------------------------------------------------------------------
+
+
+def test_two_degree_of_freedom_loop_matches_the_law_written_out():
+    reference = control.step_reference(STEP, 1.0, DT)
+    n = reference.size
+    u_ff, x_ref = control.feedforward_pair(Q, 4.0 * np.sin(np.linspace(0, 3, 100)), n,
+                                           dt=DT)
+    plant = Q.replace(Ks=1.2 * Q.Ks, u0=0.2)  # not the model x_ref came from
+    loop = control.closed_loop(plant, K_LQR, reference, feedforward=u_ff,
+                               state_reference=x_ref, vmax=3.0)
+    ad, bd = (np.asarray(m) for m in sysid.discretize(plant, DT))
+    x, xs, us = np.zeros(4), [], []
+    for k in range(n):
+        xs.append(x)
+        u = float(np.clip(u_ff[k] + K_LQR @ (np.asarray(x_ref[k]) - x), -3.0, 3.0))
+        us.append(u)
+        x = ad @ x + bd * (u + 0.2)
+    np.testing.assert_allclose(np.asarray(loop.u), us, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(loop.x), xs, atol=1e-12)
+    # on the model it came from, the pair is tracked exactly: feedback has nothing to do
+    exact = control.closed_loop(Q, K_LQR, reference, feedforward=u_ff, state_reference=x_ref)
+    np.testing.assert_allclose(np.asarray(exact.x), np.asarray(x_ref), atol=1e-12)
+    with pytest.raises(sysid.ArgumentError, match="together"):
+        control.closed_loop(Q, K_LQR, reference, feedforward=u_ff)
+
+
+def test_the_bound_input_as_feedforward_settles_the_nominal_loop_at_the_bound():
+    # the LP input with a little margin (1.9 % band and overshoot, 2.95°), its nominal
+    # response as x_ref: the nominal loop settles where no input can beat by more than 1 %
+    bound = control.time_bound(Q, band=0.019, max_overshoot=0.019,
+                               max_alpha=math.radians(2.95))
+    reference = control.step_reference(STEP, 1.5, DT)
+    u_ff, x_ref = control.feedforward_pair(Q, bound.u, reference.size, dt=DT,
+                                           hold=bound.u_hold)
+    m = control.loop_metrics(control.closed_loop(Q, K_LQR, reference, feedforward=u_ff,
+                                                 state_reference=x_ref))
+    exact_bound = control.time_bound(Q).settling_s
+    assert float(m.tip_settling_s) <= 1.02 * exact_bound  # issue 17's nominal: ≤ 0.21 s
+    assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0

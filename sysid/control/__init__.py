@@ -51,6 +51,7 @@ from ._loop import VELOCITIES as VELOCITIES
 from ._loop import ClosedLoop as ClosedLoop
 from ._loop import LoopMetrics as LoopMetrics
 from ._loop import closed_loop as closed_loop
+from ._loop import feedforward_pair as feedforward_pair
 from ._loop import loop_metrics as loop_metrics
 from ._loop import step_reference as step_reference
 from ._tune import TuneResult as TuneResult

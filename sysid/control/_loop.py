@@ -203,10 +203,12 @@ def _feedback(gains: Array, estimate: Array, r_k: Array, hub: int) -> Array:
     "atol", "max_steps", "coulomb_smoothing", "integral_zone"))
 def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, filter_hz,
           filter_zeta, substeps, rtol, atol, max_steps, coulomb_smoothing,
-          integral_zone=math.inf):
+          integral_zone=math.inf, feedforward=None, state_reference=None):
     """The sampled loop: states (batch..., N, n), commands (batch..., N), the largest step
     error ratio and whether every final state is finite. ``gains`` and ``x0`` (..., n),
-    ``reference`` (..., N); the batch is flattened onto the minor axis (state (n, B))."""
+    ``reference`` (..., N), and for two degrees of freedom ``feedforward`` (..., N) [V]
+    and ``state_reference`` (..., N, n) (None: none, and x_ref the hub reference); the
+    batch is flattened onto the minor axis (state (n, B))."""
     dtype = reference.dtype
     size = plant.n_states
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype), params)
@@ -216,6 +218,12 @@ def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, fi
     flat = math.prod(batch)
     n = reference.shape[-1]
     r = jnp.broadcast_to(reference, batch + (n,)).reshape(flat, n).T  # (N, B)
+    two_dof = feedforward is not None
+    if two_dof:
+        ff = jnp.broadcast_to(feedforward, batch + (n,)).reshape(flat, n).T  # (N, B)
+        x_ref = jnp.moveaxis(jnp.broadcast_to(state_reference, batch + (n, size)).reshape(
+            flat, n, size), 0, -1)  # (N, n, B)
+        r = (r, ff, x_ref)
     x_start = jnp.broadcast_to(x0, batch + (size,)).reshape(flat, size).T  # (n, B)
     p = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, batch).reshape(flat), params)
 
@@ -238,19 +246,26 @@ def _loop(params, gains, reference, x0, *, plant, dt, vmax, method, velocity, fi
     bias = p.u0  # (B,)
     hub = plant.hub_position
 
-    def sample(carry, r_k):
+    def sample(carry, inputs):
         # plant (n, B); filter (m channels, 2 states, B); delay line (d, B); integral (B,)
         x, z, line, accumulated = carry
+        r_k = inputs[0] if two_dof else inputs
         if velocity == "exact":
             estimate = x
         else:
             y = jnp.einsum("bmn,nb->mb", measure, x)
             estimate = plant.state_guess(p, y.T, z[:, 1, :].T).T
             z = jnp.einsum("ij,cjb->cib", fa, z) + fb[None, :, None] * y[:, None, :]
-        raw = _feedback(k[:size], estimate, r_k, hub)
+        if two_dof:
+            _, ff_k, x_ref_k = inputs
+            raw = ff_k + jnp.sum(k[:size] * (x_ref_k - estimate), 0)
+            hub_target = x_ref_k[hub]
+        else:
+            raw = _feedback(k[:size], estimate, r_k, hub)
+            hub_target = r_k
         if integral:
             raw = raw + k[size] * accumulated
-            hub_error = r_k - estimate[hub]
+            hub_error = hub_target - estimate[hub]
             # conditional integration (anti-windup): hold the integral while the command is
             # saturated and the error would drive it further into the limit
             winding = (jnp.abs(raw) > vmax) & (jnp.sign(k[size] * hub_error) == jnp.sign(raw))
@@ -303,6 +318,8 @@ def closed_loop(
     max_steps: int = LOOP_TOLERANCES.max_steps,
     coulomb_smoothing: float = COULOMB_SMOOTHING,
     integral_zone: float = INTEGRAL_ZONE,
+    feedforward: ArrayLike | None = None,
+    state_reference: ArrayLike | None = None,
 ) -> ClosedLoop:
     """Simulate the sampled, saturated loop u = K (x_ref − x̂) for a hub reference.
 
@@ -314,7 +331,10 @@ def closed_loop(
     unclipped command is past ±vmax with the error pushing it further, and while the hub
     error is larger than ``integral_zone`` [rad] (default 1°; ``math.inf`` integrates
     always), so the integral removes the offset friction or a bias leaves near the target
-    instead of winding up during the move; ``reference``
+    instead of winding up during the move. With two degrees of freedom, ``feedforward``
+    u_ff (..., N) [V] and ``state_reference`` x_ref (..., N, n) (given together, e.g. from
+    :func:`feedforward_pair`) make the law u_k = clip(u_ff,k + K (x_ref,k − x̂_k)) (the
+    integral then acts on x_ref's hub entry); ``reference``
     (..., N) the hub reference θ_ref,k [rad] at each sample (shape it before, e.g. with a
     shaper); parameter fields, gains, reference and ``x0`` (..., n) (default 0) broadcast
     over leading batch axes. The plant receives the command ``params.delay`` samples late
@@ -369,6 +389,19 @@ def closed_loop(
     if x0.shape[-1:] != (size,):
         raise ArgumentError(f"x0 must have shape (..., {size}) for plant {plant.spec}, got "
                             f"{x0.shape}", argument="x0")
+    if (feedforward is None) != (state_reference is None):
+        raise ArgumentError("feedforward and state_reference go together (two degrees of "
+                            "freedom)", argument="feedforward")
+    if feedforward is not None:
+        feedforward = jnp.asarray(feedforward, reference.dtype)
+        state_reference = jnp.asarray(state_reference, reference.dtype)
+        n_ref = reference.shape[-1]
+        if feedforward.ndim == 0 or feedforward.shape[-1] != n_ref:
+            raise ArgumentError(f"feedforward must have shape (..., {n_ref}) like the "
+                                f"reference, got {feedforward.shape}", argument="feedforward")
+        if state_reference.shape[-2:] != (n_ref, size):
+            raise ArgumentError(f"state_reference must have shape (..., {n_ref}, {size}), got "
+                                f"{state_reference.shape}", argument="state_reference")
     tries = [substeps] if substeps is not None else (
         [1] if method == "zoh" else [1, ADAPTIVE])
     for count in tries:
@@ -378,7 +411,8 @@ def closed_loop(
                                     substeps=count, rtol=float(rtol), atol=float(atol),
                                     max_steps=int(max_steps),
                                     coulomb_smoothing=float(coulomb_smoothing),
-                                    integral_zone=float(integral_zone))
+                                    integral_zone=float(integral_zone),
+                                    feedforward=feedforward, state_reference=state_reference)
         if isinstance(error, jax.core.Tracer) or float(error) <= 1.0 or not bool(finite):
             break
     how = "the adaptive solver" if count == ADAPTIVE else f"{count} sub-steps per sample"
@@ -398,6 +432,25 @@ def closed_loop(
     return ClosedLoop(t=t, reference=jnp.broadcast_to(reference, u.shape), x=x, u=u,
                       output_matrix=c, state_names=plant.state_names,
                       output_names=plant.output_names, hub_position=plant.hub_position)
+
+
+def feedforward_pair(params: Params, feedforward: ArrayLike, samples: int, *, dt: float,
+                     hold: float = 0.0, plant: str | Plant | None = None
+                     ) -> tuple[Array, Array]:
+    """A consistent two-degree-of-freedom pair for :func:`closed_loop`: the command u_ff
+    (``samples``,) [V] — ``feedforward`` (M,), then ``hold`` V — and x_ref (``samples``, n),
+    the exact-ZOH response of the linear model of ``params`` (unbatched: the nominal model,
+    with its delay and bias) to it from rest. A loop on that very model then tracks x_ref
+    with zero error, whatever K: feedback acts only on what the model gets wrong."""
+    from ..simulate import simulate
+
+    feedforward = np.asarray(feedforward, float)
+    if feedforward.ndim != 1 or not 0 < feedforward.size <= samples:
+        raise ArgumentError(f"feedforward must be a vector of at most {samples} samples, got "
+                            f"shape {feedforward.shape}", argument="feedforward")
+    u = np.concatenate([feedforward, np.full(samples - feedforward.size, float(hold))])
+    trajectory = simulate(params, u, dt=dt, plant=plant)
+    return jnp.asarray(u), trajectory.x
 
 
 def _is_real(value: object) -> bool:
