@@ -100,6 +100,9 @@ class LoopDesign(NamedTuple):
         ``velocity``, ``method``, ``plant``, ``horizon``)."""
         from .shaping import Shaper
 
+        if "u_ff" in document:
+            raise ArgumentError("a two-degree-of-freedom design (u_ff, x_ref) is not "
+                                "replayed by certify yet", argument="design")
         try:
             shaper = document.get("shaper")
             gains = [float(v) for v in document["K"]]

@@ -151,3 +151,19 @@ def test_tune_bad_plant(args, message, capsys):
     assert main(["tune", "--params", "quanser2010", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and message in err and "Traceback" not in err
+
+
+def test_tune_feedforward_writes_the_pair_and_refuses_a_shaper(tmp_path, capsys):
+    out = tmp_path / "f.json"
+    assert main(["tune", "--params", "quanser2010", "--feedforward", "--tolerance", "0.05",
+                 "--no-bound", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["u_ff"]) == len(doc["x_ref"]) and len(doc["x_ref"][0]) == 4
+    assert doc["metrics"]["tip_settling_s"] <= 0.21 and doc["law"].startswith("u = u_ff")
+    capsys.readouterr()
+    assert main(["tune", "--params", "quanser2010", "--feedforward", "--shaper", "zv",
+                 "--json", str(tmp_path / "g.json")]) == 2
+    assert "--feedforward" in capsys.readouterr().err
+    assert main(["certify", "--tune", str(out), "--params", "quanser2010", "--vary",
+                 "Ks=0.8:1.2", "--n", "4"]) == 2
+    assert "two-degree-of-freedom" in capsys.readouterr().err

@@ -594,3 +594,51 @@ def test_the_bound_input_as_feedforward_settles_the_nominal_loop_at_the_bound():
     exact_bound = control.time_bound(Q).settling_s
     assert float(m.tip_settling_s) <= 1.02 * exact_bound  # issue 17's nominal: ≤ 0.21 s
     assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0
+
+
+def replay_two_dof(params, document, n):
+    """A tune --feedforward JSON replayed sample by sample: u_ff then its last value, x_ref
+    then its last row, on the exact ZOH of ``params``."""
+    ad, bd = (np.asarray(m) for m in sysid.discretize(params, DT))
+    k = np.asarray(document["K"])
+    u_ff, x_ref = np.asarray(document["u_ff"]), np.asarray(document["x_ref"])
+    x, tip = np.zeros(4), []
+    for i in range(n):
+        tip.append(x[0] + x[1])
+        j = min(i, len(u_ff) - 1)
+        u = float(np.clip(u_ff[j] + k @ (x_ref[j] - x), -10, 10))
+        x = ad @ x + bd * u
+    tip = np.array(tip)
+    outside = np.flatnonzero(np.abs(tip - STEP) > 0.02 * STEP)
+    return (outside[-1] + 1) * DT, 100 * (tip.max() - STEP) / STEP
+
+
+def test_feedforward_design_settles_near_the_bound_and_replays_from_its_json():
+    design = control.tune(Q, feedforward=True)
+    bound = control.time_bound(Q).settling_s
+    settle = float(design.metrics.tip_settling_s)
+    assert design.feasible and settle <= 0.21 and settle <= 1.06 * bound  # issue 17
+    document = design.to_dict()
+    assert document["law"].startswith("u = u_ff + K")
+    # x_ref is the nominal model's own response to u_ff
+    x = np.asarray(sysid.simulate(Q, np.asarray(document["u_ff"]), dt=DT).x)
+    np.testing.assert_allclose(np.asarray(document["x_ref"]), x, atol=1e-12)
+    replayed, overshoot = replay_two_dof(Q, document, 3000)  # 6 s, past the pair's end
+    # loop_metrics interpolates the band crossing between samples; the replay counts samples
+    assert settle <= replayed <= settle + DT and overshoot <= 2.0
+    with pytest.raises(sysid.ArgumentError, match="shaper"):
+        control.tune(Q, feedforward=True, shaper=shaping.zv(30.0, 0.1))
+
+
+def test_robust_feedforward_design_beats_the_common_input_and_holds_between_grid_points():
+    grid = control.grid_samples(Q, {"Ks": 0.2, "Jl": 0.2})
+    design = control.tune(Q, samples=grid, feedforward=True)
+    worst = design.worst_case
+    assert design.feasible and float(worst.tip_settling_s) <= 0.30  # issue 17: <= 0.30 s
+    assert float(worst.tip_overshoot_pct) <= 2.0 and float(worst.max_alpha_deg) <= 3.0
+    fine = control.grid_samples(Q, {"Ks": 0.2, "Jl": 0.2}, levels=7)
+    between = control.loop_metrics(control.closed_loop(
+        fine, design.gains, control.step_reference(STEP, 1.5, DT),
+        feedforward=design.feedforward, state_reference=design.state_reference)).worst()
+    assert float(between.tip_settling_s) <= 0.30
+    assert float(between.tip_overshoot_pct) <= 2.0 and float(between.max_alpha_deg) <= 3.0

@@ -64,6 +64,10 @@ def register(commands) -> None:
     tun.add_argument("--integral-zone-deg", type=float, default=1.0, metavar="DEG",
                      help="with --integral: the hub error within which the integral runs "
                      "(default %(default)g deg)")
+    tun.add_argument("--feedforward", action="store_true",
+                     help="two degrees of freedom: u = u_ff + K (x_ref - x), the feedforward "
+                     "u_ff tuned with K from the time bound's input, x_ref the nominal "
+                     "model's response to it (JSON u_ff, x_ref); not with --shaper")
     tun.add_argument("--no-bound", action="store_true",
                      help="skip the time bound (sysid bound) the design is measured against")
     tun.add_argument("--json", metavar="FILE.json", help="write the design as JSON")
@@ -92,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
     samples = grid(params, spreads, args.robust)
     k_lqr = control.lqr(params, plant=plant)
     shaper = None
+    if args.feedforward and args.shaper != "none":
+        raise CommandError("--feedforward replaces the reference shaper: drop --shaper")
     if args.shaper != "none":
         try:
             wn, zeta = control.loop_mode(params, k_lqr, plant=plant)
@@ -119,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
                               method=args.method, shaper=shaper,
                               co_design=args.shaper == "robust", integral=args.integral,
                               integral_zone=math.radians(args.integral_zone_deg),
+                              feedforward=args.feedforward,
                               progress=show,
                               max_samples=max_samples(args))
     except sysid.SimulationError as err:
@@ -134,15 +141,17 @@ def run(args: argparse.Namespace) -> int:
         from ..plots import plot_closed_loop
 
         evaluate = samples if samples is not None else params
+        pair = ({} if result.feedforward is None else
+                dict(feedforward=result.feedforward, state_reference=result.state_reference))
         loops = {
             name: control.closed_loop(
                 evaluate, gains,
                 control.step_reference(step, args.horizon, args.dt, shaper=sh,
                                        max_samples=max_samples(args), plant=plant),
                 plant=plant, dt=args.dt, vmax=args.vmax, velocity=args.velocity,
-                method=args.method, integral_zone=result.integral_zone)
-            for name, gains, sh in (("LQR", result.baseline_gains, shaper),
-                                    ("tuned", result.gains, result.shaper))}
+                method=args.method, integral_zone=result.integral_zone, **extra)
+            for name, gains, sh, extra in (("LQR", result.baseline_gains, shaper, {}),
+                                           ("tuned", result.gains, result.shaper, pair))}
         writers[plot_path] = lambda tmp: plot_closed_loop(
             loops, tmp, title=f"{label}: {args.step_deg:g} deg step, {where}")
     commit_files(targets, writers)

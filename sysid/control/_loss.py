@@ -15,6 +15,7 @@ from jax import Array
 from ..model import COULOMB_SMOOTHING
 from ..shaping import Shaper
 from ..tolerances import LOOP_TOLERANCES
+from ..zoh import zoh_states
 from ._loop import _loop, _step_reference, _tip_and_deflection_rows
 
 
@@ -71,25 +72,46 @@ def _sampled_loop_matrix(ad: Array, bd: Array, gains: Array, delay: int, *, hub:
     return jnp.concatenate([plant_rows, lower], -2)
 
 
+def _feedforward_pair(z_ff, nominal, n: int, vmax: float, delay: int):
+    """The two-degree-of-freedom pair of the optimisation vector's feedforward part
+    ``z_ff`` (M,): u_ff (n,) = vmax · clip(z_ff, ±1), then the held ``nominal[3]`` V, and
+    x_ref (n, size) the nominal model's exact-ZOH response to it (``nominal`` = (Ad (size,
+    size), Bd (size,), bias u0 [V], hold [V]), the command ``delay`` samples late)."""
+    ad, bd, bias, hold = nominal
+    u = jnp.concatenate([vmax * jnp.clip(z_ff, -1.0, 1.0),
+                         jnp.full(n - z_ff.shape[0], hold, z_ff.dtype)])
+    applied = jnp.concatenate([jnp.zeros(delay, u.dtype), u])[:n] + bias
+    x = zoh_states(ad[None], bd[None], applied[None], jnp.zeros((1, bd.shape[-1]), u.dtype))
+    return u, x[0]
+
+
 @functools.partial(jax.jit, static_argnames=("plant", "n", "dt", "vmax", "velocity",
                                              "co_design", "n_impulses", "method", "substeps",
-                                             "integral_zone"))
+                                             "integral_zone", "ff_length", "ff_delay"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
                  plant, n, dt, vmax, velocity, co_design, n_impulses, method, substeps,
-                 integral_zone=math.inf):
+                 integral_zone=math.inf, nominal=None, ff_length=0, ff_delay=0):
     """Squared constraint violations (and a small tracking term) of a design, and its
-    gradient; jitted once per static layout so that repeated designs do not recompile."""
+    gradient; jitted once per static layout so that repeated designs do not recompile.
+    With ``ff_length`` M > 0 the last M entries of z are the feedforward (no shaper then),
+    and the loop runs u = u_ff + K (x_ref − x̂) (:func:`_feedforward_pair` of ``nominal``)."""
 
     def loss(z):
         gains, sh = _unpack(z, scale, base_shaper, co_design, n_impulses)
         t = jnp.arange(n) * dt
         reference = _step_reference(step, n, dt, None if sh is None else Shaper(*sh))
+        pair = {}
+        if ff_length:
+            u_ff, x_ref = _feedforward_pair(z[z.shape[0] - ff_length:], nominal, n, vmax,
+                                            ff_delay)
+            pair = dict(feedforward=u_ff, state_reference=x_ref)
         x, u, _, _ = _loop(design_set, gains, reference,
                            jnp.zeros(plant.n_states, reference.dtype), plant=plant, dt=dt,
                            vmax=vmax, method=method, velocity=velocity, filter_hz=50.0,
                            filter_zeta=0.9, substeps=substeps, rtol=LOOP_TOLERANCES.rtol,
                            atol=LOOP_TOLERANCES.atol, max_steps=LOOP_TOLERANCES.max_steps,
-                           coulomb_smoothing=COULOMB_SMOOTHING, integral_zone=integral_zone)
+                           coulomb_smoothing=COULOMB_SMOOTHING, integral_zone=integral_zone,
+                           **pair)
         tip_row, deflection_row = _tip_and_deflection_rows(
             plant.output_names, plant.hub_position,
             jnp.asarray(plant.output_matrix(design_set), x.dtype))

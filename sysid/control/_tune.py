@@ -20,6 +20,7 @@ from ..params import Params
 from ..plants import FLEXJOINT, Plant, get_plant
 from ..progress import Progress, ProgressCallback
 from ..shaping import Shaper
+from ..zoh import discretize
 from ._design import _gain_vector, lqr
 from ._loop import (
     INTEGRAL_ZONE,
@@ -33,10 +34,18 @@ from ._loop import (
     closed_loop,
     loop_metrics,
 )
-from ._loss import _Limits, _tuning_loss, _unpack
+from ._loss import _feedforward_pair, _Limits, _tuning_loss, _unpack
 
 INTEGRAL_START_PER_S = 1.0
 """The integral gain's start as a multiple of the hub gain K_θ [1/s]."""
+
+FEEDFORWARD_GAIN_START = 0.5
+"""A feedforward design starts K at this fraction of the baseline: full LQR gains drag the
+off-nominal plants onto the nominal x_ref (worst case 0.59 s against the bound input's
+0.276 s open loop on the Ks, Jl grid)."""
+
+FEEDFORWARD_FIRST_TARGET = 1.1
+"""A feedforward design's first settling target, as a multiple of its start's time bound."""
 
 
 class TuneResult(NamedTuple):
@@ -51,6 +60,10 @@ class TuneResult(NamedTuple):
     - ``baseline_gains``, ``baseline_metrics``, ``baseline_worst_case``: the same for the
       starting gains (continuous LQR with :func:`lqr_weights` unless ``init`` was given)
       with the starting shaper ``baseline_shaper``;
+    - ``feedforward`` (N,) [V] and ``state_reference`` (N, n): the two-degree-of-freedom
+      pair of a ``feedforward=True`` design (None otherwise); past their end a replay holds
+      x_ref's last row and u_ff's last value (the bound's held command, 0 for a hub that
+      integrates);
     - ``feasible``: every constraint met (on every sample); ``history``: the (settling target
       [s], met) pairs the search tried; ``evaluations``: loss-and-gradient evaluations;
       ``seconds``: wall time;
@@ -81,6 +94,8 @@ class TuneResult(NamedTuple):
     max_alpha_deg: float = math.nan
     max_overshoot_pct: float = math.nan
     integral_zone: float = math.inf
+    feedforward: np.ndarray | None = None
+    state_reference: np.ndarray | None = None
 
     def to_dict(self, *, params: str | None = None, robust: dict | None = None,
                 bound=None) -> dict:
@@ -110,6 +125,10 @@ class TuneResult(NamedTuple):
                                 "summed while |theta_ref - theta| <= integral_zone_deg")
         if self.plant != FLEXJOINT.spec:
             document.update(plant=self.plant, states=list(self.state_names))
+        if self.feedforward is not None:
+            document["law"] = document["law"].replace("u = K", "u = u_ff + K")
+            document.update(u_ff=[float(v) for v in self.feedforward],
+                            x_ref=[[float(v) for v in row] for row in self.state_reference])
         document.update({
             "dt": self.dt, "vmax": self.vmax,
             "shaper": shaper(self.shaper),
@@ -168,6 +187,10 @@ class _Problem(NamedTuple):
     method: str
     substeps: int  # fixed Tsit5 steps per sample in the gradient (1 for zoh)
     integral_zone: float  # rad, the hub error within which the integral runs
+    feedforward: tuple | None = None  # nominal (Ad, Bd, u0, hold) of the 2-DOF pair
+    feedforward_start: np.ndarray | None = None  # (M,) the bound's input over vmax
+    delay: int = 0  # samples, the command's delay (the design set shares it)
+    bound: float = math.nan  # s, the feedforward start's time bound
 
 
 class _Tally:
@@ -177,12 +200,13 @@ class _Tally:
     def __init__(self) -> None:
         self.evaluations = 0
         self.history: list[tuple[float, bool]] = []
+        self.best_z: np.ndarray | None = None  # the chosen optimisation vector
 
 
 def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, tolerance, dt,
                           vmax, settle_band, stability_margin, velocity, method,
                           design_substeps, co_design, shaper,
-                          integral_zone=INTEGRAL_ZONE) -> None:
+                          integral_zone=INTEGRAL_ZONE, feedforward=False) -> None:
     """Raise :class:`~sysid.ArgumentError` naming the first bad argument of :func:`tune`."""
     if not (_is_real(step) and math.isfinite(step) and step != 0):
         raise ArgumentError(f"step must be a non-zero number of rad, got {step}",
@@ -204,6 +228,9 @@ def _check_tune_arguments(*, step, horizon, max_alpha_deg, max_overshoot_pct, to
                             argument="design_substeps")
     if co_design and shaper is None:
         raise ArgumentError("co_design needs a starting shaper", argument="shaper")
+    if feedforward and shaper is not None:
+        raise ArgumentError("feedforward replaces the reference shaper: give one or the other",
+                            argument="feedforward")
     if not (_is_real(integral_zone) and integral_zone > 0):
         raise ArgumentError(f"integral_zone must be a positive number of radians (inf for "
                             f"always), got {integral_zone!r}", argument="integral_zone")
@@ -213,7 +240,7 @@ def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
                     init: ArrayLike | None, *, step, dt, vmax, horizon, settle_band,
                     max_alpha_deg, max_overshoot_pct, stability_margin, velocity, method,
                     design_substeps, max_samples, integral=False,
-                    integral_zone=INTEGRAL_ZONE) -> _Problem:
+                    integral_zone=INTEGRAL_ZONE, feedforward=False) -> _Problem:
     """Build the problem: the design set flattened, the horizon's sample count (refused past
     ``max_samples`` state samples), the starting gains and their scale, the design set's
     ZOH matrices and the constraint limits (with their 5 % margin)."""
@@ -230,6 +257,13 @@ def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
     if integral:  # start K_i at K_θ · 1 s⁻¹: an integral time of a second
         scale = np.append(scale, k0[plant.hub_position] * INTEGRAL_START_PER_S)
     ad, bd = _discretize_flat(design_set, dt, plant)
+    nominal = start = None
+    bound = math.nan
+    if feedforward:
+        nominal, start, bound = _feedforward_start(
+            params, samples, plant, step=step, dt=dt, vmax=vmax, n=n, settle_band=settle_band,
+            max_overshoot_pct=max_overshoot_pct, max_alpha_deg=max_alpha_deg,
+            max_samples=max_samples)
     return _Problem(
         plant=plant, params=params, samples=samples, design_set=design_set, n=n, k0=k0,
         scale=jnp.asarray(scale), ad=ad, bd=bd,
@@ -241,16 +275,48 @@ def _tuning_problem(params: Params, samples: Params | None, plant: Plant,
         step=float(step), dt=float(dt), vmax=float(vmax), horizon=float(horizon),
         settle_band=float(settle_band), velocity=velocity, method=method,
         substeps=1 if method == "zoh" else design_substeps,
-        integral_zone=float(integral_zone))
+        integral_zone=float(integral_zone), feedforward=nominal, feedforward_start=start,
+        delay=int(params.delay), bound=float(bound))
 
 
-def _measure(problem: _Problem, gains, shaper, where: Params) -> LoopMetrics:
+def _feedforward_start(params, samples, plant, *, step, dt, vmax, n, settle_band,
+                       max_overshoot_pct, max_alpha_deg, max_samples):
+    """The nominal model (Ad, Bd, u0, hold) of the 2-DOF pair and the feedforward's start:
+    the time bound's input for the design set (one input shared by the samples), with 5 %
+    margins on the band and the overshoot and 2 % on |α|, over vmax (M,)."""
+    from ._bound import time_bound
+
+    bound = time_bound(params if samples is None else samples, plant=plant, step=step,
+                       dt=dt, vmax=vmax, band=0.95 * settle_band,
+                       max_overshoot=0.95 * max_overshoot_pct / 100,
+                       max_alpha=math.radians(0.98 * max_alpha_deg), max_samples=max_samples)
+    if math.isfinite(bound.settling_s):
+        start, hold = np.asarray(bound.u, float)[:n] / vmax, bound.u_hold
+    else:
+        start, hold = np.zeros(min(n, math.ceil(0.5 / dt))), 0.0
+    ad, bd = (jnp.asarray(m) for m in discretize(params, dt, plant=plant))
+    dtype = jnp.result_type(float)
+    return ((ad, bd, jnp.asarray(params.u0, dtype), jnp.asarray(hold, dtype)), start,
+            bound.settling_s)
+
+
+def _pair(problem: _Problem, z):
+    """The design's (u_ff (N,), x_ref (N, n)) from the optimisation vector, or None."""
+    if problem.feedforward is None:
+        return None
+    size = problem.feedforward_start.size
+    return _feedforward_pair(jnp.asarray(z)[len(z) - size:], problem.feedforward, problem.n,
+                             problem.vmax, problem.delay)
+
+
+def _measure(problem: _Problem, gains, shaper, where: Params, pair=None) -> LoopMetrics:
     """Metrics of a design on the parameters ``where``, by :func:`closed_loop`'s checked
     solver (not the fixed steps the gradient goes through)."""
     reference = _step_reference(problem.step, problem.n, problem.dt, shaper)
+    extra = {} if pair is None else dict(feedforward=pair[0], state_reference=pair[1])
     loop = closed_loop(where, gains, reference, plant=problem.plant, dt=problem.dt,
                        vmax=problem.vmax, method=problem.method, velocity=problem.velocity,
-                       integral_zone=problem.integral_zone)
+                       integral_zone=problem.integral_zone, **extra)
     return loop_metrics(loop, settle_band=problem.settle_band)
 
 
@@ -265,7 +331,9 @@ def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int
             problem.limits, problem.ad, problem.bd, plant=problem.plant, n=problem.n,
             dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, co_design=co_design,
             n_impulses=n_impulses, method=problem.method, substeps=problem.substeps,
-            integral_zone=problem.integral_zone)
+            integral_zone=problem.integral_zone, nominal=problem.feedforward,
+            ff_length=0 if problem.feedforward is None else problem.feedforward_start.size,
+            ff_delay=problem.delay)
         return float(value), np.asarray(gradient, float)
 
     return objective
@@ -302,7 +370,7 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
         return np.asarray(gains), None if sh is None else Shaper(*map(np.asarray, sh))
 
     def measure(zz):
-        return _measure(problem, *decode(zz), problem.design_set).worst()
+        return _measure(problem, *decode(zz), problem.design_set, _pair(problem, zz)).worst()
 
     horizon = problem.horizon
     m = measure(z)
@@ -310,6 +378,8 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
     upper = float(m.tip_settling_s) if best is not None else None
     lower = 0.0
     target = 0.9 * upper if upper is not None else 0.5 * horizon
+    if math.isfinite(problem.bound):  # a feedforward design starts just above its bound
+        target = min(target, FEEDFORWARD_FIRST_TARGET * problem.bound)
     candidate = z
     import scipy.optimize
 
@@ -336,6 +406,7 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
             break
         target = max(0.9 * upper, 0.5 * (lower + upper)) if ok else 0.5 * (lower + upper)
     chosen = candidate if best_z is None else best_z
+    tally.best_z = np.asarray(chosen)
     return decode(chosen), best
 
 
@@ -374,11 +445,12 @@ def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best
     if impulses is not None and co_design:
         result_shaper = Shaper(np.asarray(impulses.amplitudes, float),
                                np.asarray(impulses.times, float), name="co-designed")
-    nominal = _measure(problem, gains, result_shaper, problem.params)
+    pair = None if tally.best_z is None else _pair(problem, tally.best_z)
+    nominal = _measure(problem, gains, result_shaper, problem.params, pair)
     base_nominal = _measure(problem, problem.k0, shaper, problem.params)
     worst = per = base_worst = None
     if problem.samples is not None:
-        per = _measure(problem, gains, result_shaper, problem.samples)
+        per = _measure(problem, gains, result_shaper, problem.samples, pair)
         worst = per.worst()
         base_worst = _measure(problem, problem.k0, shaper, problem.samples).worst()
     return TuneResult(
@@ -388,7 +460,9 @@ def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best
         dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, method=problem.method,
         max_alpha_deg=problem.constraints["max_alpha_deg"],
         max_overshoot_pct=problem.constraints["max_overshoot_pct"],
-        integral_zone=problem.integral_zone)
+        integral_zone=problem.integral_zone,
+        feedforward=None if pair is None else np.asarray(pair[0], float),
+        state_reference=None if pair is None else np.asarray(pair[1], float))
 
 
 def tune(
@@ -412,6 +486,7 @@ def tune(
     co_design: bool = False,
     integral: bool = False,
     integral_zone: float = INTEGRAL_ZONE,
+    feedforward: bool = False,
     max_rounds: int = 24,
     tolerance: float = 0.002,
     progress: ProgressCallback | None = None,
@@ -453,6 +528,13 @@ def tune(
     integrator's pole too. It matters where the plant resists a constant offset, e.g. hub
     Coulomb friction (``method="ode"``) or a voltage bias; the baseline stays LQR without it.
 
+    With ``feedforward`` the law has two degrees of freedom, u_k = clip(u_ff,k + K (x_ref,k −
+    x̂_k)): u_ff (the first 0.5 s or more of the horizon's commands, each within ±vmax) is
+    optimised with K, and x_ref is always the nominal model's response to it, so the pair is
+    consistent. It starts from :func:`~sysid.control.time_bound`'s input for the design set
+    (one input shared by the samples) with small margins, so the design begins near the
+    physical limit and the search shapes the feedback around it. Not with a shaper.
+
     ``progress`` receives a :class:`~sysid.progress.Progress` after each solve (task
     ``"tune"``, stage ``"target"``, ``iteration`` the solve's number, ``loss`` the solve's
     final objective, ``detail`` {target [s], met, settling [s] (measured, NaN if it does
@@ -466,19 +548,23 @@ def tune(
                           max_overshoot_pct=max_overshoot_pct, tolerance=tolerance, dt=dt,
                           vmax=vmax, settle_band=settle_band, stability_margin=stability_margin,
                           velocity=velocity, method=method, design_substeps=design_substeps,
-                          co_design=co_design, shaper=shaper, integral_zone=integral_zone)
+                          co_design=co_design, shaper=shaper, integral_zone=integral_zone,
+                          feedforward=feedforward)
     problem = _tuning_problem(params, samples, plant, init, step=step, dt=dt, vmax=vmax,
                               horizon=horizon, settle_band=settle_band,
                               max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct,
                               stability_margin=stability_margin, velocity=velocity,
                               method=method, design_substeps=design_substeps,
                               max_samples=max_samples, integral=bool(integral),
-                              integral_zone=integral_zone)
+                              integral_zone=integral_zone, feedforward=bool(feedforward))
     tally = _Tally()
     search = dict(max_rounds=max_rounds, tolerance=tolerance, progress=progress)
     if shaper is None or not co_design:
-        (gains, impulses), best = _lower_the_target(problem, np.ones(problem.scale.shape[0]),
-                                                    shaper,
+        start = np.ones(problem.scale.shape[0])
+        if problem.feedforward is not None:
+            start = np.concatenate([FEEDFORWARD_GAIN_START * start,
+                                    problem.feedforward_start])
+        (gains, impulses), best = _lower_the_target(problem, start, shaper,
                                                     False, tally, **search)
     else:
         (gains, impulses), best = _co_design(problem, shaper, tally, **search)
