@@ -16,7 +16,8 @@ Both sides get the same problem, in the same run:
   {0.8, 1, 1.2} grid (overshoot ≤ 2.5 %), minimax. Each gain problem also gets its time
   bound (``control.time_bound``: the shortest settling any input within ±10 V reaches, for
   the grid one input shared by the nine plants), and every design's settling as a multiple
-  of it.
+  of it; and the two-degree-of-freedom design (``tune(feedforward=True)``: u_ff tuned with
+  K from the bound's input), timed with its own bound computation.
 
 Times are wall times after a first call that compiles (reported apart).
 
@@ -163,6 +164,14 @@ def gain_rows(quick: bool) -> list[dict]:
                      "overshoot_pct": float(m.tip_overshoot_pct),
                      "max_alpha_deg": float(m.max_alpha_deg),
                      "meets": bool(ours.feasible),
+                     "bound_ratio": bound.ratio(float(m.tip_settling_s))})
+        tick = time.perf_counter()
+        two_dof = control.tune(q, samples=samples, max_overshoot_pct=over, feedforward=True)
+        m = two_dof.worst_case if samples is not None else two_dof.metrics
+        rows.append({"problem": label, "tool": "sysid control.tune(feedforward=True)",
+                     "seconds": time.perf_counter() - tick, "settling_s": float(m.tip_settling_s),
+                     "overshoot_pct": float(m.tip_overshoot_pct),
+                     "max_alpha_deg": float(m.max_alpha_deg), "meets": bool(two_dof.feasible),
                      "bound_ratio": bound.ratio(float(m.tip_settling_s))})
         gains, m, nm_seconds, nfev = derivative_free_gains(
             q, samples, max_overshoot=over, max_iter=300 if quick else 2000)
