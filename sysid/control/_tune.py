@@ -393,9 +393,13 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
         ok = usable and float(m.tip_settling_s) <= target + 1e-12
         tally.history.append((float(target), ok))
         _report(progress, tally, target, ok, float(m.tip_settling_s), res.fun)
-        if usable and (best is None or m.tip_settling_s < best.tip_settling_s):
+        improved = usable and (best is None or m.tip_settling_s < best.tip_settling_s)
+        if improved:
             best_z, best = candidate, m  # an improvement even when it missed the target
             upper = float(m.tip_settling_s)
+        if not ok and improved and upper - lower >= tolerance:
+            target = 0.9 * upper  # a near miss that still beat the best: keep lowering
+            continue
         if not ok:
             lower = max(lower, float(target))
             if upper is None:  # nothing feasible yet: relax the target
