@@ -146,11 +146,11 @@ def run(args: argparse.Namespace) -> int:
     return 0 if math.isfinite(result.settling_s) else 1
 
 
-def describe(result: control.TimeBound) -> str:
-    """One line: the bound, or why there is none."""
+def describe(result: control.TimeBound, label: str = "bound") -> str:
+    """One line: the bound (called ``label``), or why there is none."""
     if not math.isfinite(result.settling_s):
         return (f"  no input within +-{result.vmax:g} V settles within a "
                 f"{result.input_horizon_s:g} s input horizon ({result.solves} LPs, "
                 f"{result.seconds:.1f} s)")
-    return (f"  bound: {result.settling_s:.3f} s over {result.plants} plant(s) (input checked "
+    return (f"  {label}: {result.settling_s:.3f} s over {result.plants} plant(s) (input checked "
             f"to {result.checked_to_s:g} s; {result.solves} LPs in {result.seconds:.1f} s)")

@@ -175,8 +175,7 @@ def _bound(result, params, samples, plant, args) -> control.TimeBound | None:
     except (sysid.ArgumentError, sysid.ShapingError) as err:
         print(f"  no time bound: {err}")
         return None
-    print(describe(bound).replace("bound:", "the bound:" if samples is None else
-                                  "the common-input bound:"))
+    print(describe(bound, "the bound" if samples is None else "the common-input bound"))
     for name, metrics in (("tuned", result.metrics), ("tuned, worst", result.worst_case),
                           ("LQR", result.baseline_metrics),
                           ("LQR, worst", result.baseline_worst_case)):
