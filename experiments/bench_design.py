@@ -149,7 +149,7 @@ def gain_rows(quick: bool) -> list[dict]:
                                  ("gains, robust 3×3 grid", grid, 2.5)):
         bound = control.time_bound(q if samples is None else samples,
                                    max_overshoot=over / 100)
-        rows.append({"problem": label, "tool": "LP time bound (scipy HiGHS)",
+        rows.append({"problem": label, "tool": "LP time bound (HiGHS, warm-started dual)",
                      "seconds": bound.seconds, "bound_s": bound.settling_s,
                      "plants": bound.plants})
         tick = time.perf_counter()

@@ -34,7 +34,7 @@ def register(commands) -> None:
         "the tip within the band of a hub step, with the tip's overshoot and |alpha| limited "
         "throughout, on the sampled linear plant (exact ZOH, the parameters' delay and "
         "bias): the yardstick for any feedback design. With --robust, one input shared by "
-        "every plant of the grid. Solved as linear programs by scipy's HiGHS.")
+        "every plant of the grid. Solved as linear programs by HiGHS.")
     cmd.set_defaults(handler=run, prog=cmd.prog)
     add_params_arguments(cmd)
     add_plant_argument(cmd)

@@ -1,5 +1,5 @@
 r"""The physical limit of a move: :func:`time_bound`, the shortest tip settling time any
-input within ±vmax can reach on the sampled plant, by linear programming (scipy's HiGHS).
+input within ±vmax can reach on the sampled plant, by linear programming (HiGHS).
 
 For a hub step r, a settling index K is feasible when some command sequence c_0 … c_{M−1}
 (held by a zero-order hold, then a constant c_hold from t_M on, all within ±vmax) keeps, on
@@ -19,10 +19,12 @@ commands, so each test is one LP; the bound is the least feasible K, found by bi
 
 Each LP is solved by constraint generation: a subset of the rows first, then the rows the
 solution violates added until none is; the answer is the full LP's (a subset that is
-infeasible proves the whole infeasible). The returned input is replayed on a horizon four
-times longer than the LP's to check that the tip stays in the band past the LP's end
-(``TimeBound.checked_to_s``); where it does not, the tail doubles (up to 8 s) and the search
-runs again. The input horizon M doubles too while the bound lies past 80 % of it.
+infeasible proves the whole infeasible). The bisection's LPs share one warm-started HiGHS
+model of the LP's dual (:mod:`sysid.control._lp`), whose basis has one row per command.
+The returned input is replayed on a horizon four times longer than the LP's to check that
+the tip stays in the band past the LP's end (``TimeBound.checked_to_s``); where it does not,
+the tail doubles (up to 8 s) and the search runs again. The input horizon M doubles too
+while the bound lies past 80 % of it.
 """
 
 from __future__ import annotations
@@ -35,15 +37,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ArgumentError, ShapingError
+from ..errors import ArgumentError
 from ..limits import MAX_STATE_SAMPLES, check_work
 from ..params import Params
 from ..plants import Plant, get_plant
 from ._loop import _discretize_flat, _flatten_params, _is_real, _tip_and_deflection_rows
-
-_FEASIBILITY_TOLERANCE = 1e-7
-"""Largest row violation (in units of the normalised rows, O(1)) a solution may keep: HiGHS's
-own primal feasibility tolerance."""
+from ._lp import FEASIBILITY_TOLERANCE, FeasibilityLp
 
 _REPLAY_FACTOR = 4
 """The replay that checks the band past the LP's horizon is this many times longer."""
@@ -209,38 +208,6 @@ def _held_command(ad: np.ndarray, bd: np.ndarray, tip_rows: np.ndarray, bias: np
     return float(needed[0])
 
 
-def _solve(rows: _Rows, settle: int, chosen: np.ndarray, hold: float | None
-           ) -> tuple[bool, np.ndarray | None, int]:
-    """Feasibility of settling index ``settle`` by constraint generation over the rows
-    ``chosen`` (R,) marks, then the rows the solution violates, added to ``chosen`` (in
-    place, so a later solve starts from them) until none is. Returns (feasible, the
-    normalised commands or None, LPs solved)."""
-    from scipy.optimize import linprog
-
-    active = ~rows.band | (rows.sample >= settle)
-    columns = rows.coefficients.shape[1]
-    bounds = [(-1.0, 1.0)] * (columns - 1) + [(-1.0, 1.0) if hold is None else (hold, hold)]
-    solves = 0
-    while True:
-        solves += 1
-        use = active & chosen
-        problem = dict(c=np.zeros(columns), A_ub=rows.coefficients[use], b_ub=rows.limits[use],
-                       bounds=bounds)
-        result = linprog(**problem, method="highs-ds", options={"presolve": False})
-        if result.status not in (0, 2):  # dual simplex without presolve gave no verdict
-            result = linprog(**problem, method="highs-ipm")
-        if result.status == 2:
-            return False, None, solves
-        if result.status != 0:
-            raise ShapingError(f"time_bound: HiGHS stopped without an answer at K = {settle} "
-                               f"({result.message})")
-        violated = active & ~chosen & (rows.coefficients @ result.x - rows.limits
-                                       > _FEASIBILITY_TOLERANCE)
-        if not violated.any():
-            return True, result.x, solves
-        chosen |= violated
-
-
 def _check_bound_arguments(*, step, dt, vmax, band, max_overshoot, max_alpha, input_horizon,
                            max_input_horizon, tail) -> None:
     checks = (("step", step, lambda v: v != 0, "a non-zero number of radians"),
@@ -337,7 +304,7 @@ def time_bound(
             u, u_hold = solution[:-1] * vmax, float(solution[-1]) * vmax
             replay = _REPLAY_FACTOR * horizon
             out = _replay(ad, bd, output_rows, bias, u, u_hold, delay, replay)
-            outside = np.abs(out[:, 0, found - 1:] - 1) > band + 10 * _FEASIBILITY_TOLERANCE
+            outside = np.abs(out[:, 0, found - 1:] - 1) > band + 10 * FEASIBILITY_TOLERANCE
             checked = replay if not outside.any() else found + int(np.argmax(outside.any(0)))
             if checked < replay and tail_samples * dt < _MAX_TAIL_S:
                 tail_samples *= 2  # the tip leaves the band past the LP's horizon
@@ -365,18 +332,26 @@ def _least_settling(ad, bd, output_rows, bias, inputs: int, delay: int, horizon:
     g = _impulse_responses(ad, bd, output_rows, horizon)
     a, b = _response_matrix(g, bias, inputs, delay, horizon)
     rows = _rows(a, b, **limits)
+    coefficients, row_limits = rows.coefficients, rows.limits
+    if hold is not None:  # a fixed held command moves into the limits
+        row_limits = row_limits - coefficients[:, -1] * hold
+        coefficients = coefficients[:, :-1]
     chosen = (rows.sample <= inputs + delay + 25) | (rows.sample % 8 == 0)
+    lp = FeasibilityLp(coefficients, row_limits, chosen, rows.band, rows.sample)
+
+    def commands(x):
+        return x if hold is None else np.append(x, hold)
+
     high = inputs + delay
-    feasible, solution, solves = _solve(rows, high, chosen, hold)
-    if not feasible:
-        return None, None, solves
+    solution = lp.solve(high)
+    if solution is None:
+        return None, None, lp.solves
     low = 0  # K = 0 would need the tip in the band at rest before the move
     while high - low > 1:
         middle = (low + high) // 2
-        feasible, x, used = _solve(rows, middle, chosen, hold)
-        solves += used
-        if feasible:
+        x = lp.solve(middle)
+        if x is not None:
             high, solution = middle, x
         else:
             low = middle
-    return high, solution, solves
+    return high, commands(solution), lp.solves
