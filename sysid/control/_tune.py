@@ -36,6 +36,9 @@ from ._loop import (
 )
 from ._loss import _feedforward_pair, _Limits, _tuning_loss, _unpack
 
+_pair_of = jax.jit(_feedforward_pair, static_argnames=("n", "vmax", "delay"))
+"""The pair outside the loss, compiled once per layout (op by op, each call's scan recompiled)."""
+
 INTEGRAL_START_PER_S = 1.0
 """The integral gain's start as a multiple of the hub gain K_θ [1/s]."""
 
@@ -305,8 +308,8 @@ def _pair(problem: _Problem, z):
     if problem.feedforward is None:
         return None
     size = problem.feedforward_start.size
-    return _feedforward_pair(jnp.asarray(z)[len(z) - size:], problem.feedforward, problem.n,
-                             problem.vmax, problem.delay)
+    return _pair_of(jnp.asarray(z)[len(z) - size:], problem.feedforward, n=problem.n,
+                    vmax=problem.vmax, delay=problem.delay)
 
 
 def _measure(problem: _Problem, gains, shaper, where: Params, pair=None) -> LoopMetrics:
@@ -318,6 +321,23 @@ def _measure(problem: _Problem, gains, shaper, where: Params, pair=None) -> Loop
                        vmax=problem.vmax, method=problem.method, velocity=problem.velocity,
                        integral_zone=problem.integral_zone, **extra)
     return loop_metrics(loop, settle_band=problem.settle_band)
+
+
+def _measure_nominal_and_samples(problem: _Problem, gains, shaper, pair
+                                 ) -> tuple[LoopMetrics, LoopMetrics | None]:
+    """The metrics on the nominal parameters and on the samples (None without them), from
+    one loop over both, flattened like the design set so that the search's compiled loop
+    is reused where the set is the nominal alone."""
+    nominal, _ = _flatten_params(problem.params, jnp.result_type(float))
+    where = nominal
+    if problem.samples is not None:
+        where = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), nominal, problem.design_set)
+    metrics = _measure(problem, gains, shaper, where, pair)
+    first = jax.tree.map(lambda v: v[0], metrics)
+    if problem.samples is None:
+        return first, None
+    _, batch = _flatten_params(problem.samples)
+    return first, jax.tree.map(lambda v: v[1:].reshape(batch), metrics)
 
 
 def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int,
@@ -450,13 +470,17 @@ def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best
         result_shaper = Shaper(np.asarray(impulses.amplitudes, float),
                                np.asarray(impulses.times, float), name="co-designed")
     pair = None if tally.best_z is None else _pair(problem, tally.best_z)
-    nominal = _measure(problem, gains, result_shaper, problem.params, pair)
-    base_nominal = _measure(problem, problem.k0, shaper, problem.params)
-    worst = per = base_worst = None
-    if problem.samples is not None:
-        per = _measure(problem, gains, result_shaper, problem.samples, pair)
-        worst = per.worst()
-        base_worst = _measure(problem, problem.k0, shaper, problem.samples).worst()
+    nominal, per = _measure_nominal_and_samples(problem, gains, result_shaper, pair)
+    step_pair = None
+    if pair is not None:  # the step law as a pair, so that it runs the design's compiled loop
+        reference = _step_reference(problem.step, problem.n, problem.dt, shaper)
+        hub = jnp.zeros((problem.n, problem.plant.n_states), reference.dtype)
+        step_pair = (jnp.zeros_like(reference), hub.at[:, problem.plant.hub_position].set(
+            reference))
+    base_nominal, base_per = _measure_nominal_and_samples(problem, problem.k0, shaper,
+                                                          step_pair)
+    worst = None if per is None else per.worst()
+    base_worst = None if base_per is None else base_per.worst()
     return TuneResult(
         gains, result_shaper, nominal, worst, per, problem.k0, base_nominal, base_worst,
         best is not None, tally.history, tally.evaluations, seconds, baseline_shaper=shaper,
