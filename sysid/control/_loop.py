@@ -151,7 +151,10 @@ def _nonlinear_step(plant: Plant, coefficients, substeps: int, dt, rtol: float, 
 
     def step(y, u):
         start = (y, jnp.zeros((), y.dtype), jnp.broadcast_to(u, y.shape[1:]))
-        (y, worst, _), _ = jax.lax.scan(substep, start, None, length=substeps)
+        if substeps == 1:  # a loop of one step costs more than the step on CPU
+            (y, worst, _), _ = substep(start, None)
+        else:
+            (y, worst, _), _ = jax.lax.scan(substep, start, None, length=substeps)
         return y, worst
 
     return step

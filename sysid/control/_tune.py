@@ -418,7 +418,9 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
             best_z, best = candidate, m  # an improvement even when it missed the target
             upper = float(m.tip_settling_s)
         if not ok and improved and upper - lower >= tolerance:
-            target = 0.9 * upper  # a near miss that still beat the best: keep lowering
+            # a near miss that still beat the best: keep lowering, by bisection once the
+            # failures so far bracket the best closely
+            target = max(0.9 * upper, 0.5 * (lower + upper))
             continue
         if not ok:
             lower = max(lower, float(target))
@@ -477,7 +479,9 @@ def _summarise(problem: _Problem, gains, impulses, shaper, co_design: bool, best
         hub = jnp.zeros((problem.n, problem.plant.n_states), reference.dtype)
         step_pair = (jnp.zeros_like(reference), hub.at[:, problem.plant.hub_position].set(
             reference))
-    base_nominal, base_per = _measure_nominal_and_samples(problem, problem.k0, shaper,
+    base_gains = np.zeros(gains.size)  # K_i = 0 where the design integrates: the same law,
+    base_gains[:problem.k0.size] = problem.k0  # through the design's compiled loop
+    base_nominal, base_per = _measure_nominal_and_samples(problem, base_gains, shaper,
                                                           step_pair)
     worst = None if per is None else per.worst()
     base_worst = None if base_per is None else base_per.worst()
