@@ -79,7 +79,9 @@ class LoopDesign(NamedTuple):
     """A feedback design as ``sysid tune --json`` writes it: u = K (x_ref − x̂) for a
     ``step_deg`` hub step, sampled every ``dt`` [s], saturated at ``vmax`` [V], the
     reference shaped by ``shaper`` (a :class:`~sysid.shaping.Shaper` or None), the rates
-    ``velocity`` ``"exact"`` or ``"filtered"``, the plant simulated by ``method``."""
+    ``velocity`` ``"exact"`` or ``"filtered"``, the plant simulated by ``method``. A
+    two-degree-of-freedom design adds ``feedforward`` u_ff (M,) [V] and ``state_reference``
+    x_ref (M, n): u = u_ff + K (x_ref − x̂), both holding their last entry past sample M."""
 
     gains: tuple[float, ...]
     step_deg: float
@@ -91,18 +93,18 @@ class LoopDesign(NamedTuple):
     plant: str = "flexjoint"
     horizon: float = 1.5
     integral_zone: float = math.inf  # rad: where the integral (a last gain Ki) runs
+    feedforward: Any = None
+    state_reference: Any = None
 
     @classmethod
     def from_dict(cls, document: Mapping[str, Any], *, horizon: float | None = None
                   ) -> LoopDesign:
         """From a ``sysid tune`` JSON document (its ``K``, and ``Ki`` with
-        ``integral_zone_deg`` if any, ``dt``, ``vmax``, ``shaper``, ``step_deg``,
-        ``velocity``, ``method``, ``plant``, ``horizon``)."""
+        ``integral_zone_deg`` if any, ``u_ff`` with ``x_ref`` if any, ``dt``, ``vmax``,
+        ``shaper``, ``step_deg``, ``velocity``, ``method``, ``plant``, ``horizon``)."""
         from .shaping import Shaper
 
-        if "u_ff" in document:
-            raise ArgumentError("a two-degree-of-freedom design (u_ff, x_ref) is not "
-                                "replayed by certify yet", argument="design")
+        pair = _pair_of(document)
         try:
             shaper = document.get("shaper")
             gains = [float(v) for v in document["K"]]
@@ -118,13 +120,36 @@ class LoopDesign(NamedTuple):
                        method=str(document.get("method", "zoh")),
                        plant=str(document.get("plant", "flexjoint")),
                        horizon=float(horizon if horizon is not None
-                                     else document.get("horizon", 1.5)))
+                                     else document.get("horizon", 1.5)),
+                       feedforward=pair[0], state_reference=pair[1])
         except KeyError as err:
             raise ArgumentError(f"a tune design needs {err.args[0]!r}",
                                 argument="design") from None
         except (TypeError, ValueError) as err:
             raise ArgumentError(f"a tune design holds a value that is not a number: {err}",
                                 argument="design") from None
+
+
+def _pair_of(document: Mapping[str, Any]) -> tuple[Any, Any]:
+    """(u_ff (M,), x_ref (M, n)) of a two-degree-of-freedom document, or (None, None)."""
+    if ("u_ff" in document) != ("x_ref" in document):
+        raise ArgumentError("a two-degree-of-freedom design needs both 'u_ff' and 'x_ref'",
+                            argument="design")
+    if "u_ff" not in document:
+        return None, None
+    try:
+        u_ff = np.asarray(document["u_ff"], dtype=float)
+        x_ref = np.asarray(document["x_ref"], dtype=float)
+    except (TypeError, ValueError):
+        raise ArgumentError("a tune design's 'u_ff' and 'x_ref' must be a list of numbers and "
+                            "a list of equal-length rows of numbers", argument="design") from None
+    if u_ff.ndim != 1 or u_ff.size == 0 or x_ref.ndim != 2 or x_ref.shape[0] != u_ff.size:
+        raise ArgumentError(f"a tune design's 'x_ref' needs one row per 'u_ff' sample, got "
+                            f"{u_ff.shape} and {x_ref.shape}", argument="design")
+    if not (np.all(np.isfinite(u_ff)) and np.all(np.isfinite(x_ref))):
+        raise ArgumentError("a tune design's 'u_ff' or 'x_ref' holds a value that is not "
+                            "finite", argument="design")
+    return u_ff, x_ref
 
 
 LOOP_METRICS = ("tip_settling_s", "tip_overshoot_pct", "max_alpha_deg", "max_voltage")
@@ -156,9 +181,13 @@ class Certificate(NamedTuple):
 
     def worst(self, count: int = 10) -> list[dict[str, Any]]:
         """The ``count`` plants furthest past the specification (the largest ratio of a
-        metric to its limit), each with its index, parameters and metrics."""
-        ratio = np.max(np.stack([self.metrics[name] / limit
-                                 for name, limit in self.limits.items()]), axis=0)
+        metric to its limit; without limits, the largest first metric: the settling time or
+        the residual vibration), each with its index, parameters and metrics."""
+        if self.limits:
+            ratio = np.max(np.stack([self.metrics[name] / limit
+                                     for name, limit in self.limits.items()]), axis=0)
+        else:
+            ratio = next(iter(self.metrics.values()))
         order = np.argsort(-np.where(np.isnan(ratio), np.inf, ratio), kind="stable")[:count]
         return [{"index": int(i),
                  "params": {k: float(v[i]) for k, v in self.params.items()},
@@ -290,11 +319,21 @@ def _loop_evaluator(design: LoopDesign, plant, max_samples: float):
                * plant.n_states, what=f"{BLOCK} closed loops of {reference.shape[-1]} "
                "samples per device", argument="horizon", limit=max_samples)
     gains = np.asarray(design.gains, dtype=float)
+    pair = {}
+    if design.feedforward is not None:
+        u_ff, x_ref = (np.asarray(v, dtype=float) for v in (design.feedforward,
+                                                            design.state_reference))
+        if x_ref.ndim != 2 or x_ref.shape != (u_ff.size, plant.n_states):
+            raise ArgumentError(f"the design's x_ref needs one row of the {plant.n_states} "
+                                f"states of {plant.spec} per u_ff sample, got {x_ref.shape}",
+                                argument="design")
+        held = np.minimum(np.arange(reference.shape[-1]), u_ff.size - 1)  # last entry held
+        pair = dict(feedforward=u_ff[held], state_reference=x_ref[held])
 
     def evaluate(params):
         loop = closed_loop(params, gains, reference, plant=plant, dt=design.dt,
                            vmax=design.vmax, method=design.method, velocity=design.velocity,
-                           integral_zone=design.integral_zone)
+                           integral_zone=design.integral_zone, **pair)
         m = loop_metrics(loop)
         settling = np.where(np.isnan(m.tip_settling_s), np.inf, m.tip_settling_s)
         return np.stack([settling, m.tip_overshoot_pct, m.max_alpha_deg, m.max_voltage], -1)

@@ -72,6 +72,52 @@ def test_a_shaper_is_judged_at_each_plants_arm_mode():
     assert result.metrics["residual_vibration_pct"][near].max() < 3.0
 
 
+def test_a_two_degree_of_freedom_design_is_replayed_on_each_plant(lqr_design):
+    """A design as ``sysid tune --feedforward`` writes it (u_ff, x_ref; each holding its last
+    entry past its end) gives, on each drawn plant, the loop written out sample by sample on
+    that plant's exact ZOH."""
+    bound = control.time_bound(NOMINAL)
+    u_ff, x_ref = control.feedforward_pair(NOMINAL, bound.u, 300, dt=0.002, hold=bound.u_hold)
+    k = 0.5 * np.asarray(lqr_design.gains)
+    document = {"K": list(k), "u_ff": np.asarray(u_ff).tolist(),
+                "x_ref": np.asarray(x_ref).tolist(), "dt": 0.002, "vmax": 10.0,
+                "step_deg": 20.0, "horizon": 0.8}
+    design = certify.LoopDesign.from_dict(document)
+    draws = certify.draw_plants(NOMINAL, 6, seed=4, ranges=RANGES)
+    result = certify.certify(design, draws)
+    assert result.worst(1)[0]["metrics"]["tip_settling_s"] == pytest.approx(
+        float(np.max(result.metrics["tip_settling_s"])))  # no limits: ranked by settling
+    step = np.radians(20.0)
+    for i in range(6):
+        one = NOMINAL.replace(Ks=float(draws.Ks[i]), Jl=float(draws.Jl[i]))
+        ad, bd = (np.asarray(m) for m in sysid.discretize(one, 0.002))
+        x, tip, alpha = np.zeros(4), [], []
+        for j in range(400):  # samples 0 … 399, then the last below
+            tip.append(x[0] + x[1])
+            alpha.append(x[1])
+            m = min(j, 299)
+            u = float(np.clip(np.asarray(u_ff)[m] + k @ (np.asarray(x_ref)[m] - x), -10, 10))
+            x = ad @ x + bd * u
+        assert result.metrics["max_alpha_deg"][i] == pytest.approx(
+            np.degrees(np.max(np.abs(alpha))), rel=1e-9)
+        tip.append(x[0] + x[1])  # the record's last sample, t = 0.8 s
+        tip = np.array(tip)
+        # the metrics refine the peak by a parabola and interpolate the band crossing
+        overshoot = 100 * (tip.max() - step) / step
+        assert overshoot <= result.metrics["tip_overshoot_pct"][i] <= overshoot + 0.01
+        last_out = np.flatnonzero(np.abs(tip - step) > 0.02 * step)[-1]
+        assert last_out * 0.002 <= result.metrics["tip_settling_s"][i] <= (last_out + 1) * 0.002
+    alone = {k: v for k, v in document.items() if k != "x_ref"}
+    for broken, message in ((alone, "both"),
+                            (dict(document, u_ff=[0.0, 1.0], x_ref=[[0.0] * 4]), "one row"),
+                            (dict(document, u_ff=["a"], x_ref=[[0.0] * 4]), "numbers")):
+        with pytest.raises(sysid.ArgumentError, match=message):
+            certify.LoopDesign.from_dict(broken)
+    wrong_states = dict(document, x_ref=[[0.0] * 3] * 300)
+    with pytest.raises(sysid.ArgumentError, match="states"):
+        certify.certify(certify.LoopDesign.from_dict(wrong_states), draws)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

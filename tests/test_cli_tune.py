@@ -164,6 +164,9 @@ def test_tune_feedforward_writes_the_pair_and_refuses_a_shaper(tmp_path, capsys)
     assert main(["tune", "--params", "quanser2010", "--feedforward", "--shaper", "zv",
                  "--json", str(tmp_path / "g.json")]) == 2
     assert "--feedforward" in capsys.readouterr().err
+    report = tmp_path / "c.json"
     assert main(["certify", "--tune", str(out), "--params", "quanser2010", "--vary",
-                 "Ks=0.8:1.2", "--n", "4"]) == 2
-    assert "two-degree-of-freedom" in capsys.readouterr().err
+                 "Ks=0.999:1.001", "--n", "4", "--json", str(report)]) == 0
+    # within ±0.1 % of the design's plant, certify's replay settles as the design did
+    worst = json.loads(report.read_text())["metrics"]["tip_settling_s"]["worst"]
+    assert worst == pytest.approx(doc["metrics"]["tip_settling_s"], abs=0.01)
