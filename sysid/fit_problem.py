@@ -20,7 +20,18 @@ import numpy as np
 from . import _export
 from .params import _FIELDS, PARAM_SCALES, Params
 from .plants import Plant
-from .simulate import simulate_with_status
+from .simulate import effective_input, simulate_with_status
+from .zoh import discretize, zoh_outputs
+
+PREDICTOR_RADIUS = 1.0 - 1e-6
+"""A prediction-error fit keeps the predictor's poles (eigenvalues of Ad − L C) within this
+radius: a step that would leave it is rejected like one that cannot be simulated."""
+
+
+def predictor_gain(z, problem: _Problem):
+    """The innovations gain L (n, m) of a prediction-error fit: the last n·m unknowns."""
+    size, channels = problem.plant.n_states, len(problem.plant.measured)
+    return z[z.shape[0] - size * channels:].reshape(size, channels)
 
 
 class _Segmented(NamedTuple):
@@ -183,6 +194,7 @@ class _Problem(NamedTuple):
     coulomb_smoothing: float
     plant: Plant
     ties: tuple[tuple[str, str], ...] = ()  # (follower, leader): follower = leader
+    criterion: str = "oe"  # "oe": simulation error; "pem": one-step prediction error
 
 
 @functools.partial(jax.jit, static_argnames="problem")
@@ -204,6 +216,8 @@ def _unpack(z, init, units, data, problem: _Problem):
 @functools.partial(jax.jit, static_argnames="problem")
 def _residuals(z, init, units, data, weight, problem: _Problem):
     """Normalised data residuals, then continuity residuals, and whether all went well."""
+    if problem.criterion == "pem":
+        return _innovations(z, init, units, data, problem)
     params, starts = _unpack(z, init, units, data, problem)
     plant = problem.plant
     rows = [plant.output_names.index(name) for name in plant.measured]
@@ -222,6 +236,35 @@ def _residuals(z, init, units, data, weight, problem: _Problem):
         if count > 1:
             link_parts.append(weight * ((x[:-1, -1, :] - x0[1:]) / state_scale).ravel())
     return jnp.concatenate(data_parts + link_parts), ok
+
+
+def _innovations(z, init, units, data, problem: _Problem):
+    """The normalised one-step prediction errors (y_k − C x̂_k)/s of the predictor in
+    innovations form, x̂_{k+1} = Ad x̂_k + Bd u_eff,k + L (y_k − C x̂_k), from each record's
+    estimated x̂_0, and whether every predictor is stable (its poles within
+    :data:`PREDICTOR_RADIUS`). Written as x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k,
+    an LTI system driven by u and each measured channel, it runs on the blocked exact-ZOH
+    products, one input at a time (superposition)."""
+    params, starts = _unpack(z, init, units, data, problem)
+    plant = problem.plant
+    rows = [plant.output_names.index(name) for name in plant.measured]
+    measure = plant.output_matrix(params)[..., rows, :]  # (m, n)
+    gain = predictor_gain(z, problem)
+    parts, ok = [], True
+    for (u, y, scale, _, _, dt), x0, (_, length, _) in zip(data, starts, problem.shapes,
+                                                           strict=True):
+        ad, bd = discretize(params, dt, plant=plant)
+        closed = ad - gain @ measure
+        radius = jnp.max(jnp.abs(jnp.linalg.eigvals(jax.lax.stop_gradient(closed))))
+        ok = ok & (radius < PREDICTOR_RADIUS)
+        drive = effective_input(params, u[0, :length])
+        predicted = zoh_outputs(closed[None], bd[None], measure[None], drive[None], x0[:1])
+        for c in range(len(rows)):
+            predicted = predicted + zoh_outputs(closed[None], gain[None, :, c], measure[None],
+                                                y[c, 0][None], jnp.zeros_like(x0[:1]))
+        error = (predicted[0].T - y[:, 0]) / scale  # (m, N)
+        parts.extend(error[c] for c in range(len(rows)))
+    return jnp.concatenate(parts), ok & jnp.all(jnp.isfinite(jnp.concatenate(parts)))
 
 
 @functools.partial(jax.jit, static_argnames="problem")

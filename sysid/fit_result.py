@@ -69,6 +69,13 @@ class FitResult(NamedTuple):
     ``folds`` the :class:`~sysid.folds.Folds` of ``fit(folds=K)`` (else None). With
     ``ci_method="bootstrap"`` the intervals are the resamples' percentiles
     (:mod:`sysid.bootstrap`): ``bootstrap_samples`` kept, each record's block length.
+
+    ``criterion`` is what the fit minimised (``"oe"`` or ``"pem"``). A prediction-error fit
+    also holds ``predictor_gain`` L (n × m: states by measured channels) and
+    ``innovation_std``, each record's channels' rms one-step prediction error [rad]; its
+    ``whiteness`` (and the ``ci="auto"`` choice) then tests the innovations, which are white
+    when the model and its noise model are right, while ``fit_percent`` stays the free-run
+    simulation's.
     """
 
     params: Params
@@ -96,6 +103,9 @@ class FitResult(NamedTuple):
     folds: Any = None  # a sysid.folds.Folds when fit(folds=K) was asked
     bootstrap_block_length: list[int] = []
     bootstrap_samples: int = 0
+    criterion: str = "oe"
+    predictor_gain: Any = None  # pem: the innovations gain L (n, m)
+    innovation_std: list[dict[str, float]] = []  # pem: each record's channels' rms [rad]
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
@@ -133,12 +143,16 @@ class FitResult(NamedTuple):
             "bootstrap": ({"samples": self.bootstrap_samples,
                            "block_length_per_record": self.bootstrap_block_length}
                           if self.ci_method == "bootstrap" else None),
+            "criterion": self.criterion,
+            "predictor_gain": (None if self.predictor_gain is None else
+                               np.asarray(self.predictor_gain, dtype=float).tolist()),
+            "innovation_std_per_record": self.innovation_std or None,
         }
 
 
 def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                method, plant, coulomb_smoothing, iterations, converged,
-               identifiability_tolerance, ci="white") -> FitResult:
+               identifiability_tolerance, ci="white", criterion="oe") -> FitResult:
     n_free = len(free)
     p = jac_z.shape[1]
     zp = np.asarray(z)[:n_free]
@@ -168,6 +182,18 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
                        coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
     states, fits, white = (list(column) for column in zip(*scores, strict=True))
+    innovation_std = []
+    if criterion == "pem":  # the innovations are the residuals; test those for whiteness
+        white, k = [], 0
+        for seg in segs:
+            record, spread = {}, {}
+            for i, c in enumerate(plant.measured):
+                block = rn[edges[k]:edges[k + 1]]
+                record[c] = whiteness(block, lags=min(25, block.size - 3))
+                spread[c] = float(np.sqrt(np.mean(block ** 2)) * np.asarray(seg.scale)[i, 0])
+                k += 1
+            white.append(record)
+            innovation_std.append(spread)
     matrix = np.asarray(plant_output_matrix(plant, params))
     effective = [{c: effective_samples(np.asarray(seg.y_full)[i]
                                        - x @ matrix[plant.output_names.index(c)])
@@ -236,7 +262,7 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
         whiteness=white, loss=loss, iterations=iterations, converged=converged,
         segments=[int(seg.u.shape[0]) for seg in segs], identifiability=ident,
         plant=plant.spec, ci_method=ci, effective_samples=effective,
-        hac_bandwidth=bandwidths,
+        hac_bandwidth=bandwidths, criterion=criterion, innovation_std=innovation_std,
     )
 
 

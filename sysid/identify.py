@@ -33,7 +33,15 @@ from .covariance import CI_METHODS
 from .errors import ArgumentError, ParamsError
 from .errors import FitError as FitError
 from .fit_checks import SUSPECT_FIT_PERCENT, check_records, suspect_reasons
-from .fit_problem import _coordinates, _measured, _Objective, _Problem, _records, _segment
+from .fit_problem import (
+    _coordinates,
+    _measured,
+    _Objective,
+    _Problem,
+    _records,
+    _segment,
+    predictor_gain,
+)
 from .fit_result import FitResult as FitResult
 from .fit_result import Identifiability as Identifiability
 from .fit_result import _summarise, free_run
@@ -44,6 +52,7 @@ from .model import COULOMB_SMOOTHING
 from .params import PARAM_NAMES, Params
 from .plants import Plant, get_plant
 from .progress import Progress
+from .zoh import discretize
 
 DEFAULT_FREE = ("Ks", "Jl", "Km", "Kt")
 """Free by default. With Jh, Beq, Kg, Rm and the efficiencies fixed, voltage → (θ, α) data
@@ -88,6 +97,7 @@ def fit(
     folds: int | None = None,
     bootstrap_samples: int = BOOTSTRAP_SAMPLES,
     seed: int = 0,
+    criterion: str = "oe",
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
 
@@ -152,6 +162,16 @@ def fit(
       ``result.folds`` holds each fold's estimates and held-out FIT and the model-error
       flag.
 
+    - ``criterion``: ``"oe"`` (default) minimises the output (simulation) error, unbiased
+      when the input is independent of the disturbances (open loop). ``"pem"`` minimises
+      the one-step prediction errors of the predictor in innovations form, x̂_{k+1} = Ad x̂_k
+      + Bd u_k + L (y_k − C x̂_k), on the exact ZOH of the linear model (``method="zoh"``,
+      no segments; one sample time for all records), estimating the innovations gain L
+      (n × m, shared by the records) with the parameters: consistent also for records taken
+      in closed loop, where the voltage reacts to the disturbances. L starts from the
+      stationary Kalman predictor of the starting model and every step keeps the
+      predictor's poles inside the unit circle; ``result.predictor_gain`` holds it.
+
     Before any work, :func:`check_records` refuses records too short for the unknowns.
 
     Stops when the relative decrease of the loss and the step are below ``tolerance``.
@@ -166,6 +186,21 @@ def fit(
                             f"{bootstrap_samples!r}", argument="bootstrap_samples")
     if folds is not None:
         check_folds(folds)
+    if criterion not in CRITERIA:
+        raise ArgumentError(f"criterion must be one of {CRITERIA}, got {criterion!r}",
+                            argument="criterion")
+    if criterion == "pem":
+        for name, bad, why in (("method", method != "zoh", "the predictor runs on the exact "
+                                "ZOH of the linear model (method='zoh'); an extended "
+                                "Kalman predictor for the nonlinear one is not built"),
+                               ("segment_duration", segment_duration is not None,
+                                "the predictor is stable, so a record needs no segments"),
+                               ("ci", ci == "bootstrap", "the bootstrap refits by output "
+                                "error; use ci='white', 'hac' or 'auto'"),
+                               ("folds", folds is not None, "fold checks refit by output "
+                                "error")):
+            if bad:
+                raise ArgumentError(f"criterion='pem': {why}", argument=name)
     plant.check_params(init, source="fit: init")
     records = _records(experiments)
     free = tuple(free)
@@ -208,9 +243,16 @@ def fit(
     if not free and not estimate_x0:
         raise ValueError("nothing to fit: no free parameter and estimate_x0=False")
     segs = [_segment(r, segment_duration, plant, init) for r in records]
+    gain0 = None
+    if criterion == "pem":
+        if len({seg.dt for seg in segs}) > 1:
+            raise ArgumentError("criterion='pem': the records must share one sample time "
+                                "(the predictor gain is the same for all)", argument="data")
+        gain0 = _starting_predictor_gain(init, segs, plant)
     objective, z = _objective(init, segs, coordinates, free=free, plant=plant, method=method,
                               estimate_x0=estimate_x0, continuity_weight=continuity_weight,
-                              coulomb_smoothing=coulomb_smoothing, ties=ties)
+                              coulomb_smoothing=coulomb_smoothing, ties=ties,
+                              criterion=criterion, gain0=gain0)
     current, r = objective.cost(z)
     if r is None:
         raise FitError("the starting parameters cannot be simulated (non-finite states)")
@@ -236,12 +278,17 @@ def fit(
 
     def summarise(point, loss, residuals, iterations, converged):
         try:
-            return _summarise(point, residuals, loss, np.asarray(objective.linearize(point)[0]),
-                              objective.unpack, segs=segs, free=free,
-                              coordinates=coordinates, method=method, plant=plant,
-                              coulomb_smoothing=coulomb_smoothing, iterations=iterations,
-                              converged=converged,
-                              identifiability_tolerance=identifiability_tolerance, ci=ci)
+            summary = _summarise(
+                point, residuals, loss, np.asarray(objective.linearize(point)[0]),
+                objective.unpack, segs=segs, free=free, coordinates=coordinates,
+                method=method, plant=plant, coulomb_smoothing=coulomb_smoothing,
+                iterations=iterations, converged=converged,
+                identifiability_tolerance=identifiability_tolerance, ci=ci,
+                criterion=criterion)
+            if criterion == "pem":
+                gain = np.asarray(predictor_gain(jnp.asarray(point), objective.problem))
+                summary = summary._replace(predictor_gain=gain)
+            return summary
         except ParamsError as err:  # e.g. an exp() that overflowed to inf
             raise FitError(f"the fit ended outside the physical laws: {err}") from None
 
@@ -311,10 +358,12 @@ def _check_ties(ties: Mapping[str, str] | None, free: tuple[str, ...], plant: Pl
 
 
 def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
-               continuity_weight, coulomb_smoothing, ties=()) -> tuple[_Objective, jnp.ndarray]:
+               continuity_weight, coulomb_smoothing, ties=(), criterion="oe",
+               gain0=None) -> tuple[_Objective, jnp.ndarray]:
     """The compiled residuals of the fit and its starting unknowns z: the free parameters'
     coordinates, then per record the states that start its segments (the first one only
-    when ``estimate_x0``)."""
+    when ``estimate_x0``), then for ``criterion="pem"`` the predictor gain ``gain0`` (n, m)
+    row by row."""
     size = plant.n_states
     first_fixed = not estimate_x0
     layout, offset = [], len(free)
@@ -326,7 +375,7 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
         free=free, log=tuple(c.log for c in coordinates), layout=tuple(layout),
         shapes=tuple((seg.u.shape[0], seg.y.shape[2], seg.samples) for seg in segs),
         first_fixed=first_fixed, method=method, coulomb_smoothing=float(coulomb_smoothing),
-        plant=plant, ties=tuple(ties))
+        plant=plant, ties=tuple(ties), criterion=criterion)
     put = jax.device_put  # no compiled conversion per host array
     objective = _Objective(
         init=init, units=put(np.array([c.unit for c in coordinates], dtype=float)),
@@ -339,7 +388,30 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
                     for c, name in zip(coordinates, free, strict=True)])]
     for seg in segs:
         z0.append((seg.starts[1:] if first_fixed else seg.starts).ravel())
+    if criterion == "pem":
+        z0.append(np.asarray(gain0, dtype=float).ravel())
     return objective, put(np.concatenate(z0))
+
+
+CRITERIA = ("oe", "pem")
+"""What :func:`fit` minimises: the output (simulation) error, or the one-step prediction
+error of the predictor in innovations form (the prediction-error method)."""
+
+
+def _starting_predictor_gain(init: Params, segs, plant: Plant) -> np.ndarray:
+    """A stable starting innovations gain L (n, m): the stationary Kalman predictor of the
+    starting model for a white input disturbance of 0.1 V (Q = 0.01 Bd Bdᵀ, the structure
+    of a hub torque) and channel noise of 0.1 % of each channel's spread."""
+    import scipy.linalg
+
+    seg = segs[0]
+    ad, bd = (np.asarray(m, dtype=float) for m in discretize(init, seg.dt, plant=plant))
+    rows = [plant.output_names.index(name) for name in plant.measured]
+    c = np.asarray(plant.output_matrix(init), dtype=float)[rows]
+    q = 0.01 * np.outer(bd, bd) + 1e-14 * np.eye(bd.size)
+    r = np.diag((1e-3 * np.asarray(seg.scale, dtype=float)[:, 0]) ** 2)
+    p = scipy.linalg.solve_discrete_are(ad.T, c.T, q, r)
+    return ad @ p @ c.T @ np.linalg.inv(c @ p @ c.T + r)
 
 
 ODE_WARM_START_STEPS = 30

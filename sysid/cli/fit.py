@@ -74,6 +74,11 @@ def register(commands) -> None:
                      "(coloured residuals: Newey-West, prewhitened), bootstrap (200 "
                      "moving-block resamples, refitted) or auto (default: hac when the "
                      "residuals of some log are not white)")
+    fit.add_argument("--criterion", choices=("oe", "pem"), default="oe",
+                     help="what the fit minimises: oe (default: the simulation error, for "
+                     "open-loop logs) or pem (the one-step prediction error of a Kalman "
+                     "predictor whose gain is estimated too: consistent for logs taken in "
+                     "closed loop; linear model, --method zoh)")
     fit.add_argument("--folds", type=int, metavar="K",
                      help="refit on K contiguous blocks of the log (each log alone when there "
                      "are several) and flag a model error when they disagree beyond their "
@@ -122,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
                            method=args.method,
                            segment_duration=args.segment, continuity_weight=args.continuity,
                            min_fit_percent=args.min_fit, plant=plant,
-                           progress=_show_progress, ci=args.ci, folds=args.folds)
+                           progress=_show_progress, ci=args.ci, folds=args.folds,
+                           criterion=args.criterion)
         comparison = (sysid.compare(checks, result.params, method=args.method, plant=plant)
                       if checks else None)
     except ValueError as err:
@@ -232,11 +238,17 @@ def _print_fit_summary(result, validation) -> None:
           f"loss {result.loss:.6g}")
     for name in result.at_bound:
         print(f"warning: {name} ended at its bound; no interval is given for it")
+    residuals = "innovations" if result.criterion == "pem" else "residuals"
+    if result.criterion == "pem":
+        spread = "; ".join(", ".join(f"{c} {math.degrees(v):.3g} deg" for c, v in r.items())
+                           for r in result.innovation_std)
+        print(f"prediction error: rms one-step innovations {spread} (predictor gain L in "
+              "result.json)")
     for i, fit_white in enumerate(result.whiteness):
         coloured = [c for c, test in fit_white.items() if not test.white]
         if coloured:
-            print(f"note: record {i + 1}: the residuals of {' and '.join(coloured)} are not "
-                  "white (Ljung-Box, 1 %): the model leaves structure in the data")
+            print(f"note: record {i + 1}: the {residuals} of {' and '.join(coloured)} are "
+                  "not white (Ljung-Box, 1 %): the model leaves structure in the data")
     effective = "; ".join(", ".join(f"{c} {n:.0f}" for c, n in record.items())
                           for record in result.effective_samples)
     basis = {"hac": "HAC (coloured residuals; Newey-West, prewhitened)",

@@ -34,11 +34,14 @@ Layout:
 - ``_tune.py``: :func:`tune`, :class:`TuneResult` and the named steps of the search;
 - ``_bound.py``: :func:`time_bound` and :class:`TimeBound`, the shortest settling time any
   input within ±vmax reaches on the sampled plant (a linear program), the yardstick every
-  design is measured against.
+  design is measured against;
+- ``_data.py``: :func:`closed_loop_log`, the log a lab records in closed loop (a random hub
+  torque, noisy quantised encoders feeding the controller), for closed-loop identification.
 """
 
 from ._bound import TimeBound as TimeBound
 from ._bound import time_bound as time_bound
+from ._data import closed_loop_log as closed_loop_log
 from ._design import grid_samples as grid_samples
 from ._design import loop_mode as loop_mode
 from ._design import lqr as lqr
