@@ -244,7 +244,7 @@ def _innovations(z, init, units, data, problem: _Problem):
     estimated x̂_0, and whether every predictor is stable (its poles within
     :data:`PREDICTOR_RADIUS`). Written as x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k,
     an LTI system driven by u and each measured channel, it runs on the blocked exact-ZOH
-    products, one input at a time (superposition)."""
+    product as a batch of 1 + m single-input systems, summed (superposition)."""
     params, starts = _unpack(z, init, units, data, problem)
     plant = problem.plant
     rows = [plant.output_names.index(name) for name in plant.measured]
@@ -257,12 +257,15 @@ def _innovations(z, init, units, data, problem: _Problem):
         closed = ad - gain @ measure
         radius = jnp.max(jnp.abs(jnp.linalg.eigvals(jax.lax.stop_gradient(closed))))
         ok = ok & (radius < PREDICTOR_RADIUS)
-        drive = effective_input(params, u[0, :length])
-        predicted = zoh_outputs(closed[None], bd[None], measure[None], drive[None], x0[:1])
-        for c in range(len(rows)):
-            predicted = predicted + zoh_outputs(closed[None], gain[None, :, c], measure[None],
-                                                y[c, 0][None], jnp.zeros_like(x0[:1]))
-        error = (predicted[0].T - y[:, 0]) / scale  # (m, N)
+        drive = jnp.concatenate([effective_input(params, u[0, :length])[None], y[:, 0]])
+        columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): u's, then each y_c's
+        starts = jnp.concatenate([x0[:1], jnp.zeros((len(rows), x0.shape[-1]), x0.dtype)])
+        width = len(rows) + 1
+        predicted = jnp.sum(zoh_outputs(jnp.broadcast_to(closed, (width,) + closed.shape),
+                                        columns, jnp.broadcast_to(measure, (width,)
+                                                                  + measure.shape),
+                                        drive, starts), axis=0)  # (N, m)
+        error = (predicted.T - y[:, 0]) / scale  # (m, N)
         parts.extend(error[c] for c in range(len(rows)))
     return jnp.concatenate(parts), ok & jnp.all(jnp.isfinite(jnp.concatenate(parts)))
 
