@@ -1,4 +1,5 @@
-"""Output-error grey-box fitting of the physical parameters, with uncertainty.
+"""Grey-box fitting of the physical parameters, with uncertainty: output error, or the
+prediction error of a Kalman predictor for records taken in closed loop.
 
 :func:`fit` estimates the free parameters (kept positive by a log reparameterisation, or on
 a linear scale with a lower bound 0 for Beq, Bl and Tc, and inside optional bounds by
@@ -6,7 +7,8 @@ projection) and each record's initial state,
 from one or several records sharing the parameters. It minimises the per-channel normalised
 output error of θ and α: Levenberg–Marquardt on the exact Jacobian (forward-mode autodiff
 through the simulator), stopping on convergence, after a short optax Adam warm start for
-the nonlinear model.
+the nonlinear model. With ``criterion="pem"`` it minimises instead the one-step prediction
+errors of the predictor in innovations form, its gain estimated with the parameters.
 
 Long or drifting records can be cut into segments (multiple shooting): each segment starts
 from its own estimated state, simulated as one batch, and a weighted continuity residual ties
