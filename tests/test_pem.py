@@ -94,6 +94,24 @@ def test_pem_removes_most_of_the_closed_loop_bias_of_output_error(closed_loop_fi
             assert pem_fit.whiteness[0][channel].fraction_outside <= 0.2
 
 
+def test_with_white_encoder_noise_pem_is_within_one_percent_with_white_innovations():
+    """Where the noise model holds (white encoder noise instead of quantisation, a small hub
+    torque) the predictor is the right one: PEM within 1 % on each log and closer than OE,
+    its innovations white, its intervals covering."""
+    covered = 0
+    for seed in (200, 201, 202):
+        log = control.closed_loop_log(Q, K_LQR, SQUARE, torque_noise=0.005, noise=4.4e-4,
+                                      seed=seed)
+        oe = sysid.fit(log, START, free=FREE)
+        pem = sysid.fit(log, START, free=FREE, criterion="pem")
+        # measured: PEM 0.46, 0.22, 0.43 %; OE 0.57, 0.58, 0.47 %
+        assert worst_error_pct(pem) <= 1.0 and worst_error_pct(pem) < worst_error_pct(oe)
+        assert all(t.fraction_outside <= 0.1 for t in pem.whiteness[0].values())
+        assert all(t.fraction_outside >= 0.9 for t in oe.whiteness[0].values())
+        covered += sum(pem.ci95[n][0] <= float(getattr(Q, n)) <= pem.ci95[n][1] for n in FREE)
+    assert covered >= 10  # of 12 (measured 11)
+
+
 def test_on_open_loop_data_pem_agrees_with_oe_within_their_intervals():
     log = sysid.synthesize(Q, np.asarray(sysid.signals.prbs(N, DT, amplitude=3.0, seed=2)), dt=DT,
                            method="zoh", noise=2e-4, seed=5)
