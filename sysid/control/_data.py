@@ -84,6 +84,7 @@ def closed_loop_log(
     c = np.asarray(plant.output_matrix(params), dtype=float)
     measure = c[[plant.output_names.index(name) for name in plant.measured]]  # (m, n)
     fa, fb = (np.asarray(m, dtype=float) for m in _filter_matrices(filter_hz, filter_zeta, dt))
+    guess = _state_guess_map(plant, params, len(measure))
     rng = np.random.default_rng(seed)
     disturbance = rng.normal(0.0, torque_noise, n) / _torque_per_volt(params) \
         if torque_noise > 0 else np.zeros(n)
@@ -102,7 +103,7 @@ def closed_loop_log(
             y = np.round(y / count) * count + 0.0
         if z is None:  # the filter starts at the first reading, at rest (as closed_loop)
             z = np.stack([y, np.zeros_like(y)], 1)
-        estimate = np.asarray(plant.state_guess(params, y, z[:, 1]), dtype=float)
+        estimate = guess(y, z[:, 1])
         z = z @ fa.T + fb[None, :] * y[:, None]
         target[hub] = reference[k]
         u = float(np.clip(gains @ (target - estimate) + extra[k], -vmax, vmax))
@@ -121,3 +122,21 @@ def closed_loop_log(
                                              "quantize": quantize, "seed": seed,
                                              "gains": gains.tolist()}})
 
+
+def _state_guess_map(plant: Plant, params: Params, channels: int):
+    """``plant.state_guess`` for one sample as a numpy function of (y (m,), rate (m,)): an
+    affine map read off once (each step would otherwise dispatch a dozen small JAX
+    operations), or the plant's own call where its guess is not affine."""
+    eye, none = np.eye(channels), np.zeros((channels, channels))
+    offset = np.asarray(plant.state_guess(params, none[0], none[0]), dtype=float)
+    from_y = np.asarray(plant.state_guess(params, eye, none), dtype=float) - offset
+    from_rate = np.asarray(plant.state_guess(params, none, eye), dtype=float) - offset
+
+    def affine(y, rate):
+        return offset + y @ from_y + rate @ from_rate
+
+    probe = np.random.default_rng(0).normal(size=(2, channels))
+    exact = np.asarray(plant.state_guess(params, probe[0], probe[1]), dtype=float)
+    if np.allclose(affine(probe[0], probe[1]), exact, rtol=1e-12, atol=1e-12):
+        return affine
+    return lambda y, rate: np.asarray(plant.state_guess(params, y, rate), dtype=float)
