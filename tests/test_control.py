@@ -225,6 +225,44 @@ def test_tuning_on_the_nonlinear_plant_pushes_through_hub_friction():
     assert float(m.tip_overshoot_pct) <= 2.0 and float(m.max_alpha_deg) <= 3.0
 
 
+def test_forward_and_reverse_mode_give_the_nonlinear_tuning_loss_the_same_gradient():
+    """The single-plant nonlinear design takes its gradient in forward mode (faster there):
+    it must be the reverse-mode gradient, and both the central finite difference."""
+    from sysid.control import _loss, _tune
+    from sysid.plants import get_plant
+
+    rough = Q.replace(Tc=0.03, Jh=2.084e-3, Beq=0.015)
+    problem = _tune._tuning_problem(
+        rough, None, get_plant(None), None, step=STEP, dt=DT, vmax=10.0, horizon=0.6,
+        settle_band=0.0125, max_alpha_deg=3.0, max_overshoot_pct=2.0, stability_margin=3.0,
+        velocity="filtered", method="ode", design_substeps=4, max_samples=1e9, integral=True)
+    assert _loss.use_forward_mode(method="ode", plants=1, size=5)
+    assert not _loss.use_forward_mode(method="zoh", plants=1, size=5)
+    assert not _loss.use_forward_mode(method="ode", plants=9, size=5)
+
+    def loss_and_gradient(z, forward):
+        value, gradient = _loss._tuning_loss(
+            jnp.asarray(z), 0.3, problem.design_set, problem.scale, None, problem.step,
+            problem.limits, problem.ad, problem.bd, plant=problem.plant, n=problem.n,
+            dt=problem.dt, vmax=problem.vmax, velocity=problem.velocity, co_design=False,
+            n_impulses=0, method="ode", substeps=problem.substeps,
+            integral_zone=problem.integral_zone, forward_mode=forward)
+        return float(value), np.asarray(gradient)
+
+    z = np.array([1.3, 0.8, 1.1, 0.9, 2.0])
+    value, forward = loss_and_gradient(z, True)
+    reverse_value, reverse = loss_and_gradient(z, False)
+    assert value > 0 and value == pytest.approx(reverse_value, rel=1e-12)
+    np.testing.assert_allclose(forward, reverse, rtol=1e-9, atol=1e-9 * np.abs(reverse).max())
+    for i in range(z.size):
+        h = 1e-6 * abs(z[i])
+        up, down = z.copy(), z.copy()
+        up[i] += h
+        down[i] -= h
+        difference = (loss_and_gradient(up, True)[0] - loss_and_gradient(down, True)[0]) / (2 * h)
+        assert difference == pytest.approx(forward[i], rel=1e-4, abs=1e-6 * np.abs(forward).max())
+
+
 def test_shaped_reference_is_exact_on_the_grid_and_keeps_the_final_value():
     sh = shaping.Shaper(np.array([0.3, 0.7]), np.array([0.0, 0.1]))
     ref = np.asarray(control.step_reference(2.0, 199 * DT, DT, shaper=sh))

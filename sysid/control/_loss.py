@@ -18,6 +18,9 @@ from ..tolerances import LOOP_TOLERANCES
 from ..zoh import zoh_states
 from ._loop import _loop, _step_reference, _tip_and_deflection_rows
 
+FORWARD_MODE_MAX_SIZE = 16
+"""The most unknowns for which :func:`use_forward_mode` may choose forward mode."""
+
 
 class _Limits(NamedTuple):
     band: float  # rad, the tip band the search enforces after the target time
@@ -87,14 +90,18 @@ def _feedforward_pair(z_ff, nominal, n: int, vmax: float, delay: int):
 
 @functools.partial(jax.jit, static_argnames=("plant", "n", "dt", "vmax", "velocity",
                                              "co_design", "n_impulses", "method", "substeps",
-                                             "integral_zone", "ff_length", "ff_delay"))
+                                             "integral_zone", "ff_length", "ff_delay",
+                                             "forward_mode"))
 def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limits, ad, bd, *,
                  plant, n, dt, vmax, velocity, co_design, n_impulses, method, substeps,
-                 integral_zone=math.inf, nominal=None, ff_length=0, ff_delay=0):
+                 integral_zone=math.inf, nominal=None, ff_length=0, ff_delay=0,
+                 forward_mode=False):
     """Squared constraint violations (and a small tracking term) of a design, and its
     gradient; jitted once per static layout so that repeated designs do not recompile.
     With ``ff_length`` M > 0 the last M entries of z are the feedforward (no shaper then),
-    and the loop runs u = u_ff + K (x_ref − x̂) (:func:`_feedforward_pair` of ``nominal``)."""
+    and the loop runs u = u_ff + K (x_ref − x̂) (:func:`_feedforward_pair` of ``nominal``).
+    ``forward_mode`` takes the gradient in forward mode, every direction of z at once
+    (:func:`use_forward_mode` says when that is the faster)."""
 
     def loss(z):
         gains, sh = _unpack(z, scale, base_shaper, co_design, n_impulses)
@@ -131,4 +138,20 @@ def _tuning_loss(z, target, design_set, scale, base_shaper, step, limits: _Limit
         return (band_term / limits.band**2 + over_term / limits.overshoot**2
                 + alpha_term / limits.alpha**2 + 1e4 * stab_term + 1e-3 * tracking)
 
-    return jax.value_and_grad(loss)(z)
+    if not forward_mode:
+        return jax.value_and_grad(loss)(z)
+    directions = jnp.eye(z.shape[0], dtype=z.dtype)
+    return jax.vmap(lambda v: jax.jvp(loss, (z,), (v,)), out_axes=(None, 0))(directions)
+
+
+def use_forward_mode(*, method: str, plants: int, size: int) -> bool:
+    """Whether :func:`_tuning_loss` should take its gradient in forward mode: for the
+    nonlinear loop of one plant and at most :data:`FORWARD_MODE_MAX_SIZE` unknowns. Each
+    fixed Tsit5 step of one plant is a few hundred scalar operations, so the loop is bound
+    by the cost of running an operation, not its width: carrying the ``size`` tangents with
+    the primal costs little, while reverse mode runs the loop a second time, backwards,
+    over stored residuals (measured on the real rig's integral design, 5 unknowns: 7.5 ms
+    against 11.6 ms an evaluation). With several plants a step has real work, and with the
+    linear loop the step is one small product: there reverse mode is as fast or faster
+    (the Ks, Jl grid of nine plants, zoh: 1.7 ms reverse, 5.0 ms forward)."""
+    return method == "ode" and plants == 1 and size <= FORWARD_MODE_MAX_SIZE

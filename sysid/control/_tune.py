@@ -34,7 +34,7 @@ from ._loop import (
     closed_loop,
     loop_metrics,
 )
-from ._loss import _feedforward_pair, _Limits, _tuning_loss, _unpack
+from ._loss import _feedforward_pair, _Limits, _tuning_loss, _unpack, use_forward_mode
 
 _pair_of = jax.jit(_feedforward_pair, static_argnames=("n", "vmax", "delay"))
 """The pair outside the loss, compiled once per layout (op by op, each call's scan recompiled)."""
@@ -344,6 +344,8 @@ def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int
                       tally: _Tally):
     """The L-BFGS objective ``f(z, target) -> (loss, gradient)`` in numpy, counting
     evaluations in ``tally``."""
+    plants = int(problem.bd.shape[0])
+
     def objective(z, target):
         tally.evaluations += 1
         value, gradient = _tuning_loss(
@@ -353,7 +355,8 @@ def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int
             n_impulses=n_impulses, method=problem.method, substeps=problem.substeps,
             integral_zone=problem.integral_zone, nominal=problem.feedforward,
             ff_length=0 if problem.feedforward is None else problem.feedforward_start.size,
-            ff_delay=problem.delay)
+            ff_delay=problem.delay,
+            forward_mode=use_forward_mode(method=problem.method, plants=plants, size=len(z)))
         return float(value), np.asarray(gradient, float)
 
     return objective
