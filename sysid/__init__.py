@@ -14,6 +14,7 @@ from . import fit_result as fit_result
 from . import limits as limits
 from . import outputs as outputs
 from . import plants as plants
+from . import prediction as prediction
 from . import shaping as shaping
 from . import signals as signals
 from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse
@@ -53,10 +54,8 @@ from .errors import SimulationError as SimulationError
 from .errors import SysidError as SysidError
 from .errors import WorkLimitError as WorkLimitError
 from .identify import DEFAULT_FREE as DEFAULT_FREE
-from .identify import Comparison as Comparison
 from .identify import FitResult as FitResult
 from .identify import Identifiability as Identifiability
-from .identify import compare as compare
 from .identify import fit as fit
 from .metrics import WhitenessTest as WhitenessTest
 from .metrics import fit_percent as fit_percent
@@ -91,6 +90,8 @@ from .plants import FlexLink as FlexLink
 from .plants import Plant as Plant
 from .plants import get_plant as get_plant
 from .progress import Progress as Progress
+from .scoring import Comparison as Comparison
+from .scoring import compare as compare
 from .select import Candidate as Candidate
 from .select import CandidateResult as CandidateResult
 from .select import Selection as Selection

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import analysis, control, data, identify, shaping
+from . import analysis, control, data, identify, scoring, shaping
 from .params import load_params
 from .progress import Progress
 
@@ -73,7 +73,7 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
     tick = time.perf_counter()
     fit = identify.fit(log, start, free=tuple(START_FACTORS))
     fit_seconds = time.perf_counter() - tick
-    validation = identify.compare(check, fit.params)
+    validation = scoring.compare(check, fit.params)
     fitted = fit.params
     report("1/5", f"      converged in {fit.iterations} iterations, {fit_seconds:.1f} s; FIT θ "
              f"{fit.fit_percent[0]['theta']:.1f} %, α {fit.fit_percent[0]['alpha']:.1f} %; "

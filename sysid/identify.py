@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,6 @@ from .errors import FitError as FitError
 from .fit_checks import SUSPECT_FIT_PERCENT, check_records, suspect_reasons
 from .fit_problem import (
     _coordinates,
-    _measured,
     _Objective,
     _Problem,
     _records,
@@ -46,10 +45,9 @@ from .fit_problem import (
 )
 from .fit_result import FitResult as FitResult
 from .fit_result import Identifiability as Identifiability
-from .fit_result import _summarise, free_run
+from .fit_result import _summarise
 from .folds import check_folds, fold_check, fold_pieces
 from .limits import MAX_STATE_SAMPLES
-from .metrics import WhitenessTest
 from .model import COULOMB_SMOOTHING
 from .params import PARAM_NAMES, Params
 from .plants import Plant, get_plant
@@ -332,6 +330,8 @@ def fit(
                    mode_search=None, ci=ci)
 
     def score(pieces, params):
+        from .scoring import compare  # scoring fits the initial states with fit
+
         return compare(pieces, params, method=method, plant=plant,
                        coulomb_smoothing=coulomb_smoothing)
 
@@ -602,45 +602,3 @@ def _search_mode_frequencies(records, init: Params, free: tuple[str, ...], group
         if trials:
             best = min(trials, key=lambda trial: (trial[0], trial[1]))[2]
     return best
-
-
-class Comparison(NamedTuple):
-    """:func:`compare`'s scores of fixed parameters on records: per record the estimated
-    initial state ``x0`` (n,), the simulated ``states`` (N, n), ``fit_percent`` and
-    ``whiteness`` per measured channel."""
-
-    x0: list[np.ndarray]
-    states: list[np.ndarray]
-    fit_percent: list[dict[str, float]]
-    whiteness: list[dict[str, WhitenessTest]]
-
-
-def compare(
-    experiments: Any,
-    params: Params,
-    *,
-    method: str = "zoh",
-    plant: str | Plant | None = None,
-    estimate_x0: bool = True,
-    coulomb_smoothing: float = COULOMB_SMOOTHING,
-) -> Comparison:
-    """Score ``params`` of ``plant`` on records it was not fitted to, as MATLAB ``compare``
-    does: each record simulated open-loop from its logged voltage, from an initial state
-    estimated on that record (``estimate_x0``, the parameters held fixed) or from rest at
-    its first measured values."""
-    plant = get_plant(plant)
-    records = _records(experiments)
-    if estimate_x0:
-        result = fit(records, params, free=(), method=method, warm_start_steps=0, ci="white",
-                     coulomb_smoothing=coulomb_smoothing, plant=plant)
-        return Comparison(result.x0, result.states, result.fit_percent, result.whiteness)
-    x0s, scores = [], []
-    for record in records:
-        y = _measured(record, plant)
-        x0s.append(np.asarray(plant.state_guess(params, y[:, 0], np.zeros(len(y))), float))
-        scores.append(free_run(params, np.asarray(record.u, float), y, float(record.dt),
-                                x0s[-1], method, coulomb_smoothing, plant))
-    states, fits, white = (list(column) for column in zip(*scores, strict=True))
-    return Comparison(x0s, states, fits, white)
-
-

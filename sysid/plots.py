@@ -60,7 +60,8 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
 
 
 def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None,
-             dpi: int = 100, label: str = "fitted", held_out: int = 0) -> None:
+             dpi: int = 100, label: str = "fitted", held_out: int = 0,
+             also: tuple[str, list] | None = None) -> None:
     """Write a PNG laying fitted responses over measured ones, with residuals.
 
     ``records`` have ``t``, ``theta``, ``alpha`` (N,) [s, rad]; ``predictions`` are the
@@ -68,7 +69,8 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
     states of ``flexjoint``, or a plant's measured outputs), drawn as ``label``. One column
     per record: θ measured and modelled [deg], α measured and modelled [deg], and both
     residuals [deg]. The last ``held_out`` records are titled as validation records. The
-    title wraps to the figure's width.
+    title wraps to the figure's width. ``also`` = (label, one (N, 2) array per record) draws
+    a second model line, e.g. a K-step prediction next to the simulation, and its residuals.
     """
     fig = Figure(figsize=(5.0 * len(records) + 1.0, 7.0), layout="constrained")
     axes = np.atleast_2d(fig.subplots(3, len(records), sharex="col", squeeze=False))
@@ -86,6 +88,16 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
         ax_alpha.set_ylabel("deflection α [deg]")
         ax_res.plot(t, theta - np.degrees(x[:, 0]), label="θ residual")
         ax_res.plot(t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
+        if also is not None:
+            other_label, others = also
+            other = np.asarray(others[k])
+            ax_theta.plot(t, np.degrees(other[:, 0]), ":", color="k", label=other_label)
+            ax_alpha.plot(t, np.degrees(other[:, 1]), ":", color="k", label=other_label)
+            ax_res.plot(t, theta - np.degrees(other[:, 0]), ":", color="tab:blue",
+                        label=f"θ residual, {other_label}")
+            ax_res.plot(t, alpha - np.degrees(other[:, 1]), ":", color="tab:red",
+                        label=f"α residual, {other_label}")
+            ax_alpha.legend(loc="best")
         ax_res.set_ylabel("residual [deg]")
         ax_res.set_xlabel("time t [s]")
         ax_res.legend(loc="best")

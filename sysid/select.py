@@ -41,10 +41,11 @@ import numpy as np
 from .errors import ArgumentError
 from .fit_problem import _measured, _records
 from .fit_result import FitResult
-from .identify import Comparison, compare, fit
+from .identify import fit
 from .params import PARAM_NAMES, Params, out_of_range
 from .plants import PLANT_SPECS, Plant, get_plant
 from .progress import Progress
+from .scoring import Comparison, compare
 
 CRITERIA = ("aic", "bic", "fpe")
 DEFAULT_FIT_MARGIN = 0.5

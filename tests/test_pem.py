@@ -135,14 +135,131 @@ def test_pem_refuses_what_it_does_not_do(options, argument):
     assert info.value.argument == argument
 
 
-def test_cli_fit_criterion_pem_writes_the_predictor(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def pem_command(tmp_path_factory):
+    """One `sysid fit --criterion pem` of a closed-loop log written as a DAQ would, shared by
+    the command-line tests: (the log's path, the output folder, what it printed)."""
+    import contextlib
+    import io
+
+    folder = tmp_path_factory.mktemp("pem")
     log = control.closed_loop_log(Q, K_LQR, SQUARE[:2500], torque_noise=TORQUE,
                                   quantize=4096, seed=3)
-    path = tmp_path / "loop.csv"
+    path = folder / "loop.csv"
     sysid.save_experiment(log, path)
-    assert main(["fit", str(path), "--init", "quanser2010", "--set", "Ks=1.0",
-                 "--free", "Ks,Jl,Km,Kt", "--criterion", "pem", "--out",
-                 str(tmp_path / "out")]) == 0
-    assert "innovations" in capsys.readouterr().out
-    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        status = main(["fit", str(path), "--init", "quanser2010", "--set", "Ks=1.0",
+                       "--free", "Ks,Jl,Km,Kt", "--criterion", "pem", "--out",
+                       str(folder / "out")])
+    assert status == 0
+    return path, folder / "out", printed.getvalue()
+
+
+def test_cli_fit_criterion_pem_writes_the_predictor(pem_command):
+    _, out, printed = pem_command
+    assert "innovations" in printed
+    result = json.loads((out / "result.json").read_text())
     assert result["criterion"] == "pem" and np.shape(result["predictor_gain"]) == (4, 2)
+
+
+def test_k_step_prediction_is_the_predictor_written_out(closed_loop_fits):
+    """sysid.prediction.predict against the predictor run sample by sample in numpy, then
+    each prediction propagated K − 1 samples on the input alone; K = 1 gives the fit's
+    innovations, K past the record the simulation."""
+    log, _, pem = closed_loop_fits[1]
+    ad, bd = (np.asarray(m) for m in sysid.discretize(pem.params, DT))
+    c = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+    gain, x0 = pem.predictor_gain, np.asarray(pem.x0[0], float)
+    y, u = np.stack([log.theta, log.alpha]), np.asarray(log.u)
+    samples, horizon = 300, 7
+    one_step = np.empty((samples + 1, 4))
+    one_step[0] = x0
+    for k in range(samples):
+        one_step[k + 1] = ad @ one_step[k] + bd * u[k] + gain @ (y[:, k] - c @ one_step[k])
+    expected = np.empty((samples, 2))
+    for k in range(samples):
+        start = max(k - horizon + 1, 0)
+        x = one_step[start].copy()
+        for i in range(start, k):
+            x = ad @ x + bd * u[i]
+        expected[k] = c @ x
+    predicted = sysid.prediction.predict(pem.params, u, y, dt=DT, predictor_gain=gain,
+                                         horizon=horizon, x0=x0)
+    np.testing.assert_allclose(predicted[:samples], expected, rtol=0, atol=1e-12)
+    innovations = y.T - sysid.prediction.predict(pem.params, u, y, dt=DT, predictor_gain=gain,
+                                                 horizon=1, x0=x0)
+    rms = np.sqrt(np.mean(innovations ** 2, axis=0))
+    assert rms[0] == pytest.approx(pem.innovation_std[0]["theta"], rel=1e-9)
+    assert rms[1] == pytest.approx(pem.innovation_std[0]["alpha"], rel=1e-9)
+    simulated = np.asarray(sysid.simulate(pem.params, u, dt=DT, x0=x0).x)[:, :2]
+    for far in (N, 10 * N, float("inf")):
+        np.testing.assert_allclose(sysid.prediction.predict(
+            pem.params, u, y, dt=DT, predictor_gain=gain, horizon=far, x0=x0), simulated,
+            rtol=0, atol=1e-9)
+
+
+def test_compare_scores_the_k_step_prediction_and_without_a_gain_the_simulation(
+        closed_loop_fits):
+    log, oe, pem = closed_loop_fits[2]
+    simulation = sysid.compare(log, pem.params)
+    assert simulation.prediction_fit_percent is None and simulation.horizon == float("inf")
+    fits = {k: sysid.compare(log, pem.params, horizon=k, predictor_gain=pem.predictor_gain)
+            for k in (1, 10)}
+    for channel in ("theta", "alpha"):
+        one, ten = (fits[k].prediction_fit_percent[0][channel] for k in (1, 10))
+        assert one > ten > simulation.fit_percent[0][channel]  # less data, worse prediction
+        assert fits[1].fit_percent[0][channel] == pytest.approx(
+            simulation.fit_percent[0][channel])  # the simulation's score is still there
+    no_noise_model = sysid.compare(log, oe.params, horizon=10)
+    assert no_noise_model.prediction_fit_percent == no_noise_model.fit_percent  # as MATLAB
+    for bad in (0, 2.5, -1, "3", True, float("nan")):
+        with pytest.raises(sysid.ArgumentError) as info:
+            sysid.compare(log, pem.params, horizon=bad, predictor_gain=pem.predictor_gain)
+        assert info.value.argument == "horizon"
+    with pytest.raises(sysid.ArgumentError) as info:
+        sysid.compare(log, pem.params, horizon=5, predictor_gain=pem.predictor_gain[:3])
+    assert info.value.argument == "predictor_gain"
+    with pytest.raises(sysid.ArgumentError) as info:
+        sysid.compare(log, pem.params, horizon=5, predictor_gain=pem.predictor_gain,
+                      method="ode")
+    assert info.value.argument == "method"
+
+
+def test_cli_compare_horizon_scores_the_prediction_of_a_pem_fit(pem_command, tmp_path, capsys):
+    path, fitted, _ = pem_command
+    out = tmp_path / "cmp"
+    assert main(["compare", str(path), "--params", str(fitted / "params.json"), "--horizon",
+                 "10", "--predictor", str(fitted / "result.json"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "10-step prediction: FIT" in printed
+    document = json.loads((out / "compare.json").read_text())
+    assert document["horizon"] == 10
+    scores, simulated = document["prediction_fit_percent"], document["fit_percent"]
+    assert scores["theta"] > simulated["theta"] and scores["alpha"] > simulated["alpha"]
+    assert document["logs"][0]["prediction_fit_percent"] == scores
+    assert (out / "compare-1.png").stat().st_size > 10_000
+
+
+def test_cli_compare_horizon_bad_input_is_one_line(pem_command, tmp_path, capsys):
+    path, fitted, _ = pem_command
+    oe_result = tmp_path / "oe.json"
+    document = json.loads((fitted / "result.json").read_text())
+    oe_result.write_text(json.dumps(document | {"predictor_gain": None}))
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(document | {"predictor_gain": document["predictor_gain"][:3]}))
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(document | {"plant": "flexlink:2"}))
+    cases = [(["--horizon", "0"], "--horizon"), (["--horizon", "ten"], "--horizon"),
+             (["--predictor", str(fitted / "result.json")], "--horizon K"),
+             (["--horizon", "5", "--predictor", str(oe_result)], "predictor_gain"),
+             (["--horizon", "5", "--predictor", str(short)], "shape"),
+             (["--horizon", "5", "--predictor", str(other)], "plant"),
+             (["--horizon", "5", "--predictor", str(tmp_path / "absent.json")], "cannot read"),
+             (["--horizon", "5", "--predictor", str(path)], "JSON")]
+    for k, (extra, expected) in enumerate(cases):
+        out = tmp_path / f"cmp{k}"
+        status = main(["compare", str(path), "--params", str(fitted / "params.json"),
+                       *extra, "--out", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert status == 2 and expected in err and "\n" not in err and not out.exists(), extra

@@ -17,6 +17,7 @@ import numpy as np
 import sysid
 
 from .. import data, limits, outputs, signals
+from .._checks import parse_json
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
@@ -506,6 +507,23 @@ def read_voltage_csv(name: str, n: int) -> np.ndarray:
         raise CommandError(f"{where}: has {len(u)} data rows in column 'u', but "
                            f"round(duration/dt) = {n} are needed")
     return u
+
+
+def read_json_object(path: str, flag: str) -> dict:
+    """The JSON object in the file ``path`` given with ``flag``; a :class:`CommandError`
+    naming both where it cannot be read, is not UTF-8, not JSON or not an object."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            text = handle.read(1 << 24)
+    except OSError as err:
+        raise CommandError(f"{flag} {path}: cannot read it ({err.strerror})") from None
+    except UnicodeDecodeError:
+        raise CommandError(f"{flag} {path}: not UTF-8 text") from None
+    document = parse_json(text, where=f"{flag} {path}", error=sysid.ArgumentError,
+                          argument=flag, expected="a JSON object")
+    if not isinstance(document, dict):
+        raise CommandError(f"{flag} {path}: not a JSON object")
+    return document
 
 
 def finite_or_none(value: float) -> float | None:

@@ -12,7 +12,6 @@ import numpy as np
 import sysid
 
 from .. import certify as cert
-from .._checks import parse_json
 from ._common import (
     CommandError,
     add_output_options,
@@ -24,6 +23,7 @@ from ._common import (
     json_writer,
     max_samples,
     parameters,
+    read_json_object,
 )
 
 LIMIT_FLAGS = {"max_settling": "tip_settling_s", "max_overshoot_pct": "tip_overshoot_pct",
@@ -75,21 +75,6 @@ def register(commands) -> None:
     cmd.set_defaults(plot=None)
 
 
-def _read_json(path: str, flag: str) -> dict:
-    try:
-        with open(path, encoding="utf-8") as handle:
-            text = handle.read(1 << 24)
-    except OSError as err:
-        raise CommandError(f"{flag} {path}: cannot read it ({err.strerror})") from None
-    except UnicodeDecodeError:
-        raise CommandError(f"{flag} {path}: not UTF-8 text") from None
-    document = parse_json(text, where=f"{flag} {path}", error=sysid.ArgumentError,
-                          argument=flag, expected="a JSON object")
-    if not isinstance(document, dict):
-        raise CommandError(f"{flag} {path}: not a JSON object")
-    return document
-
-
 def _vary(text: str, nominal: sysid.Params) -> dict[str, tuple[float, float]]:
     ranges = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
@@ -115,7 +100,7 @@ def _vary(text: str, nominal: sysid.Params) -> dict[str, tuple[float, float]]:
 
 
 def _from_fit(path: str, nominal: sysid.Params | None):
-    document = _read_json(path, "--fit")
+    document = read_json_object(path, "--fit")
     try:
         entries = document["params"]
         free = [name for name, e in entries.items() if e.get("free") and e.get("std")]
@@ -182,13 +167,13 @@ def run(args: argparse.Namespace) -> int:
         nominal, _, plant = parameters(args.params, args.set, plant=args.plant)
     if args.tune:
         try:
-            design = cert.LoopDesign.from_dict(_read_json(args.tune, "--tune"),
+            design = cert.LoopDesign.from_dict(read_json_object(args.tune, "--tune"),
                                                horizon=args.horizon)
         except sysid.ArgumentError as err:
             raise CommandError(f"--tune {args.tune}: {err}") from None
         wrong = sorted(set(limits) - set(cert.LOOP_METRICS))
     else:
-        document = _read_json(args.shaper, "--shaper")
+        document = read_json_object(args.shaper, "--shaper")
         try:
             design = sysid.shaping.Shaper.from_dict(document)
         except sysid.SysidError as err:

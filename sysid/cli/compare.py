@@ -1,16 +1,19 @@
-"""``sysid compare``: score saved parameters on logs, open loop from the logged voltage
-(DIR/compare.json, one DIR/compare-K.png per log)."""
+"""``sysid compare``: score saved parameters on logs, open loop from the logged voltage and,
+with ``--horizon K``, K samples ahead by a prediction-error fit's predictor (DIR/compare.json,
+one DIR/compare-K.png per log)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
 import sysid
 
+from ..prediction import check_predictor_gain
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -23,6 +26,7 @@ from ._common import (
     fit_cells,
     parameters,
     plan_folder,
+    read_json_object,
     read_logs,
     warn_reversed_deflections,
 )
@@ -34,8 +38,9 @@ def register(commands) -> None:
         description="Simulate the --params model open loop from each log's voltage and score "
         "it per log and channel (FIT %%, residual whiteness), from an initial state estimated "
         "on the log (the parameters held) or, with --from-rest, from rest at its first "
-        "samples. Writes DIR/compare.json and one overlay-and-residual figure per log "
-        "(DIR/compare-1.png, ...).",
+        "samples. With --horizon K it also scores the K-step-ahead prediction (by the "
+        "--predictor of a 'sysid fit --criterion pem'). Writes DIR/compare.json and one "
+        "overlay-and-residual figure per log (DIR/compare-1.png, ...).",
     )
     cmp_.set_defaults(handler=run, prog=cmp_.prog)
     add_data_argument(cmp_, what="the logs to score")
@@ -46,22 +51,69 @@ def register(commands) -> None:
     cmp_.add_argument("--from-rest", action="store_true",
                       help="start each log from rest at its first samples instead of an "
                       "estimated initial state")
+    cmp_.add_argument("--horizon", metavar="K", default="inf",
+                      help="also score the K-step-ahead prediction (K samples, or inf: the "
+                      "simulation, the default), as MATLAB's compare(data, model, K)")
+    cmp_.add_argument("--predictor", metavar="RESULT_JSON",
+                      help="the result.json of a 'sysid fit --criterion pem' whose "
+                      "predictor_gain makes the predictions (without it the model has no "
+                      "noise model and its prediction is the simulation)")
     add_log_arguments(cmp_)
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_output_options(cmp_, folder=True)
 
 
+def _horizon(text: str) -> float:
+    if text.strip().lower() in ("inf", "infinity"):
+        return math.inf
+    try:
+        value = int(text)
+    except ValueError:
+        raise CommandError(f"--horizon {text!r}: write a whole number of samples >= 1, or "
+                           "inf") from None
+    if value < 1:
+        raise CommandError(f"--horizon {text!r}: write a whole number of samples >= 1, or inf")
+    return float(value)
+
+
+def _predictor_gain(path: str, plant) -> np.ndarray:
+    """The predictor_gain of a prediction-error fit's result.json, checked for ``plant``."""
+    document = read_json_object(path, "--predictor")
+    gain = document.get("predictor_gain")
+    if gain is None:
+        raise CommandError(f"--predictor {path}: no key 'predictor_gain' with a value (write "
+                           "it with 'sysid fit --criterion pem')")
+    recorded = document.get("plant", sysid.FLEXJOINT.spec)
+    if recorded != plant.spec:
+        raise CommandError(f"--predictor {path}: key 'plant': its gain is for plant "
+                           f"{recorded!r}, the parameters are of plant {plant.spec!r}")
+    try:
+        return check_predictor_gain(gain, plant)
+    except sysid.ArgumentError as err:
+        raise CommandError(f"--predictor {path}: key 'predictor_gain': {err}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    horizon = _horizon(args.horizon)
+    if args.predictor is not None and horizon == math.inf:
+        raise CommandError("--predictor makes K-step predictions: give --horizon K too")
+    if args.predictor is not None and args.method != "zoh":
+        raise CommandError("--predictor: K-step predictions need --method zoh (the linear "
+                           "model; there is no extended Kalman predictor)")
+    gain = None if args.predictor is None else _predictor_gain(args.predictor, plant)
     records = read_logs(args.data, args, flag="DATA")
     inputs = [str(r.metadata.get("source", "")) for r in records]
     if args.params not in sysid.NAMED_SETS:
         inputs.append(args.params)
+    if args.predictor is not None:
+        inputs.append(args.predictor)
     target = plan_folder(args.out, "--out", force=args.force, command="compare", inputs=inputs)
     warn_reversed_deflections(records, args.data, params)
     try:
         comparison = sysid.compare(records, params, method=args.method, plant=plant,
-                                   estimate_x0=not args.from_rest)
+                                   estimate_x0=not args.from_rest, horizon=horizon,
+                                   predictor_gain=gain)
     except (ValueError, sysid.ArgumentError) as err:
         raise CommandError(str(err)) from None
     except sysid.FitError as err:
@@ -69,13 +121,25 @@ def run(args: argparse.Namespace) -> int:
                            status=1) from None
     start = "from rest" if args.from_rest else "from an estimated initial state"
     print(f"{label} ({plant.spec}, {args.method}), open loop {start}:")
-    for text, scores, white in zip(args.data, comparison.fit_percent, comparison.whiteness,
-                                   strict=True):
+    predicting = horizon != math.inf
+    ahead = f"{int(horizon)}-step prediction" if predicting else ""
+    if predicting and gain is None:
+        ahead += " (no noise model: the simulation)"
+    for k, (text, scores, white) in enumerate(zip(args.data, comparison.fit_percent,
+                                                  comparison.whiteness, strict=True)):
         coloured = [c for c, test in white.items() if not test.white]
         note = f" (residuals of {', '.join(coloured)} not white)" if coloured else ""
         print(f"  {text}: FIT {fit_cells(scores)}{note}")
-    mean = {c: float(np.mean([f[c] for f in comparison.fit_percent])) for c in plant.measured}
+        if predicting:
+            print(f"    {ahead}: FIT {fit_cells(comparison.prediction_fit_percent[k])}")
+
+    def mean_of(scores):
+        return {c: float(np.mean([f[c] for f in scores])) for c in plant.measured}
+
+    mean = mean_of(comparison.fit_percent)
     print(f"  mean: FIT {fit_cells(mean)}")
+    if predicting:
+        print(f"  mean, {ahead}: FIT {fit_cells(mean_of(comparison.prediction_fit_percent))}")
     document = {
         "params": label, "plant": plant.spec, "method": args.method,
         "initial_state": "rest" if args.from_rest else "estimated",
@@ -89,6 +153,12 @@ def run(args: argparse.Namespace) -> int:
                                                       strict=True)],
         "sysid_version": sysid.__version__,
     }
+    if predicting:
+        document.update(horizon=int(horizon), predictor=args.predictor,
+                        prediction_fit_percent=mean_of(comparison.prediction_fit_percent))
+        for entry, scores in zip(document["logs"], comparison.prediction_fit_percent,
+                                 strict=True):
+            entry["prediction_fit_percent"] = scores
     rows = [plant.output_names.index(c) for c in plant.measured]
 
     def fill(folder: Path) -> None:
@@ -98,8 +168,11 @@ def run(args: argparse.Namespace) -> int:
         for k, (record, states) in enumerate(zip(records, comparison.states, strict=True),
                                              start=1):
             predicted = np.asarray(plant.outputs(params, states))[:, rows]
+            also = None
+            if predicting:
+                also = (f"{int(horizon)} steps ahead", [comparison.predictions[k - 1]])
             plot_fit([record], [predicted], folder / f"compare-{k}.png",
-                     title=f"{label}: open loop {start}", label="model")
+                     title=f"{label}: open loop {start}", label="model", also=also)
 
     commit_folder(target, fill)
     print(f"wrote {args.out}/compare.json and {len(records)} figure(s)")
