@@ -240,11 +240,14 @@ def _residuals(z, init, units, data, weight, problem: _Problem):
 
 def _innovations(z, init, units, data, problem: _Problem):
     """The normalised one-step prediction errors (y_k − C x̂_k)/s of the predictor in
-    innovations form, x̂_{k+1} = Ad x̂_k + Bd u_eff,k + L (y_k − C x̂_k), from each record's
-    estimated x̂_0, and whether every predictor is stable (its poles within
-    :data:`PREDICTOR_RADIUS`). Written as x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k,
-    an LTI system driven by u and each measured channel, it runs on the blocked exact-ZOH
-    product as a batch of 1 + m single-input systems, summed (superposition)."""
+    innovations form from each record's estimated x̂_0, and whether every predictor is stable
+    (the poles of Ad − L C at rest within :data:`PREDICTOR_RADIUS`) and ran.
+
+    The linear model (``method="zoh"``) runs x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k,
+    an LTI system driven by u and each measured channel, on the blocked exact-ZOH product as
+    a batch of 1 + m single-input systems, summed (superposition). The nonlinear one
+    (``method="ode"``) runs the constant-gain extended predictor x̂_{k+1} = F(x̂_k, u_eff,k)
+    + L (y_k − C x̂_k), F one sample of the nonlinear model (:func:`_nonlinear_predictor`)."""
     params, starts = _unpack(z, init, units, data, problem)
     plant = problem.plant
     rows = [plant.output_names.index(name) for name in plant.measured]
@@ -257,17 +260,74 @@ def _innovations(z, init, units, data, problem: _Problem):
         closed = ad - gain @ measure
         radius = jnp.max(jnp.abs(jnp.linalg.eigvals(jax.lax.stop_gradient(closed))))
         ok = ok & (radius < PREDICTOR_RADIUS)
-        drive = jnp.concatenate([effective_input(params, u[0, :length])[None], y[:, 0]])
-        columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): u's, then each y_c's
-        starts = jnp.concatenate([x0[:1], jnp.zeros((len(rows), x0.shape[-1]), x0.dtype)])
-        width = len(rows) + 1
-        predicted = jnp.sum(zoh_outputs(jnp.broadcast_to(closed, (width,) + closed.shape),
-                                        columns, jnp.broadcast_to(measure, (width,)
-                                                                  + measure.shape),
-                                        drive, starts), axis=0)  # (N, m)
+        applied = effective_input(params, u[0, :length])
+        if problem.method == "ode":
+            predicted, ran = _nonlinear_predictor(params, applied, y[:, 0], x0[0], dt,
+                                                  gain, measure, problem)
+            ok = ok & ran
+        else:
+            drive = jnp.concatenate([applied[None], y[:, 0]])
+            columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): u's, then each y_c's
+            starts = jnp.concatenate([x0[:1], jnp.zeros((len(rows), x0.shape[-1]),
+                                                        x0.dtype)])
+            width = len(rows) + 1
+            predicted = jnp.sum(zoh_outputs(jnp.broadcast_to(closed, (width,) + closed.shape),
+                                            columns, jnp.broadcast_to(measure, (width,)
+                                                                      + measure.shape),
+                                            drive, starts), axis=0)  # (N, m)
         error = (predicted.T - y[:, 0]) / scale  # (m, N)
         parts.extend(error[c] for c in range(len(rows)))
     return jnp.concatenate(parts), ok & jnp.all(jnp.isfinite(jnp.concatenate(parts)))
+
+
+def _nonlinear_predictor(params, applied, y, x0, dt, gain, measure, problem: _Problem):
+    """The predicted measured channels C x̂_k (N, m) of the constant-gain extended predictor
+    x̂_{k+1} = F(x̂_k, u_k) + L (y_k − C x̂_k), and whether every sample's solve met the
+    loop tolerances. F is one Tsit5 step across the sample with the input held (the ZOH),
+    as ``simulate(method="ode")`` takes it; where any step's error estimate misses the
+    tolerances the whole record is predicted again with an adaptive solve per sample."""
+    import diffrax
+
+    from .stepper import adaptive_step, tsit5_step
+    from .tolerances import DEFAULT_TOLERANCES
+
+    plant = problem.plant
+    coefficients = plant.coefficients(params)
+    rtol, atol = DEFAULT_TOLERANCES.rtol, DEFAULT_TOLERANCES.atol
+
+    def rates(state, u_k):
+        return jnp.stack(jnp.broadcast_arrays(*plant.rates(
+            coefficients, state, u_k, coulomb_smoothing=problem.coulomb_smoothing)))
+
+    def correct(state, y_k):  # state (n, 1): the innovation and its correction
+        innovation = y_k - measure @ state[:, 0]
+        return innovation, (gain @ innovation)[:, None]
+
+    def fixed(state, inputs):
+        u_k, y_k = inputs
+        innovation, correction = correct(state, y_k)
+        advanced, ratio = tsit5_step(rates, state, u_k, dt, rtol=rtol, atol=atol)
+        return advanced + correction, (y_k - innovation, ratio)
+
+    def adaptive_sample(carry, inputs):
+        state, failed = carry
+        u_k, y_k = inputs
+        innovation, correction = correct(state, y_k)
+        advanced, missed = adaptive_step(rates, state, u_k, dt, rtol=rtol, atol=atol,
+                                         max_steps=DEFAULT_TOLERANCES.max_steps,
+                                         adjoint=diffrax.ForwardMode())  # the fit's jacfwd
+        return (advanced + correction, failed | missed), y_k - innovation
+
+    inputs = (applied[:, None], y.T)  # u_k (1,) for the batch of one, y_k (m,)
+    _, (predicted, ratios) = jax.lax.scan(fixed, x0[:, None], inputs)
+
+    def adaptive():
+        (_, failed), values = jax.lax.scan(adaptive_sample, (x0[:, None], jnp.array(False)),
+                                           inputs)
+        return values, ~failed
+
+    return jax.lax.cond(jnp.all(ratios <= 1.0), lambda: (predicted, jnp.array(True)),
+                        adaptive)
 
 
 @functools.partial(jax.jit, static_argnames="problem")

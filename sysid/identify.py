@@ -8,7 +8,8 @@ from one or several records sharing the parameters. It minimises the per-channel
 output error of θ and α: Levenberg–Marquardt on the exact Jacobian (forward-mode autodiff
 through the simulator), stopping on convergence, after a short optax Adam warm start for
 the nonlinear model. With ``criterion="pem"`` it minimises instead the one-step prediction
-errors of the predictor in innovations form, its gain estimated with the parameters.
+errors of the predictor in innovations form (the extended one, with a constant gain, for
+the nonlinear model), its gain estimated with the parameters.
 
 Long or drifting records can be cut into segments (multiple shooting): each segment starts
 from its own estimated state, simulated as one batch, and a weighted continuity residual ties
@@ -165,12 +166,14 @@ def fit(
     - ``criterion``: ``"oe"`` (default) minimises the output (simulation) error, unbiased
       when the input is independent of the disturbances (open loop). ``"pem"`` minimises
       the one-step prediction errors of the predictor in innovations form, x̂_{k+1} = Ad x̂_k
-      + Bd u_k + L (y_k − C x̂_k), on the exact ZOH of the linear model (``method="zoh"``,
-      no segments; one sample time for all records), estimating the innovations gain L
-      (n × m, shared by the records) with the parameters: consistent also for records taken
-      in closed loop, where the voltage reacts to the disturbances. L starts from the
-      stationary Kalman predictor of the starting model and every step keeps the
-      predictor's poles inside the unit circle; ``result.predictor_gain`` holds it.
+      + Bd u_k + L (y_k − C x̂_k), on the exact ZOH of the linear model (``method="zoh"``),
+      or with ``method="ode"`` the constant-gain extended predictor x̂_{k+1} = F(x̂_k, u_k)
+      + L (y_k − C x̂_k), F one sample of the nonlinear model (no segments; one sample time
+      for all records), estimating the innovations gain L (n × m, shared by the records)
+      with the parameters: consistent also for records taken in closed loop, where the
+      voltage reacts to the disturbances. L starts from the stationary Kalman predictor of
+      the starting model's linearisation and every step keeps the poles of Ad − L C (at
+      rest) inside the unit circle; ``result.predictor_gain`` holds it.
 
     Before any work, :func:`check_records` refuses records too short for the unknowns.
 
@@ -190,10 +193,7 @@ def fit(
         raise ArgumentError(f"criterion must be one of {CRITERIA}, got {criterion!r}",
                             argument="criterion")
     if criterion == "pem":
-        for name, bad, why in (("method", method != "zoh", "the predictor runs on the exact "
-                                "ZOH of the linear model (method='zoh'); an extended "
-                                "Kalman predictor for the nonlinear one is not built"),
-                               ("segment_duration", segment_duration is not None,
+        for name, bad, why in (("segment_duration", segment_duration is not None,
                                 "the predictor is stable, so a record needs no segments"),
                                ("ci", ci == "bootstrap", "the bootstrap refits by output "
                                 "error; use ci='white', 'hac' or 'auto'"),

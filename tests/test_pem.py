@@ -125,7 +125,7 @@ def test_on_open_loop_data_pem_agrees_with_oe_within_their_intervals():
 
 
 @pytest.mark.parametrize("options, argument", [
-    (dict(method="ode"), "method"), (dict(segment_duration=1.0), "segment_duration"),
+    (dict(segment_duration=1.0), "segment_duration"),
     (dict(ci="bootstrap"), "ci"), (dict(criterion="ekf"), "criterion")])
 def test_pem_refuses_what_it_does_not_do(options, argument):
     log = control.closed_loop_log(Q, K_LQR, SQUARE[:1000])
@@ -263,3 +263,35 @@ def test_cli_compare_horizon_bad_input_is_one_line(pem_command, tmp_path, capsys
                        *extra, "--out", str(out)])
         err = capsys.readouterr().err.strip()
         assert status == 2 and expected in err and "\n" not in err and not out.exists(), extra
+
+
+def test_nonlinear_pem_innovations_are_the_extended_predictor_written_out():
+    """method="ode": the constant-gain extended predictor x̂_{k+1} = F(x̂_k, u_k) + L e_k,
+    against the same predictor with F taken sample by sample from simulate(method="ode")
+    (diffrax, adaptive) on a hub with Coulomb friction."""
+    rough = Q.replace(Tc=0.01, Jh=2.084e-3, Beq=0.015)
+    log = control.closed_loop_log(rough, K_LQR, SQUARE[:400], torque_noise=TORQUE,
+                                  quantize=4096, seed=11)
+    result = sysid.fit(log, rough, free=(), criterion="pem", method="ode")
+    gain, x = result.predictor_gain, np.asarray(result.x0[0], float)
+    y = np.stack([log.theta, log.alpha])
+    errors = np.empty((2, y.shape[1]))
+    for k in range(y.shape[1]):
+        errors[:, k] = y[:, k] - x[:2]
+        held = np.full(2, log.u[k])
+        x = np.asarray(sysid.simulate(rough, held, dt=DT, x0=x, method="ode").x)[1] \
+            + gain @ errors[:, k]
+    rms = np.sqrt(np.mean(errors ** 2, axis=1))
+    assert result.innovation_std[0]["theta"] == pytest.approx(rms[0], rel=1e-5)
+    assert result.innovation_std[0]["alpha"] == pytest.approx(rms[1], rel=1e-5)
+
+
+def test_nonlinear_pem_agrees_with_linear_pem_where_the_models_agree(closed_loop_fits):
+    """On the horizontal, frictionless quanser2010 the nonlinear model is the linear one to
+    within the solver: the two predictors' estimates agree far inside their intervals."""
+    log, _, linear = closed_loop_fits[3]
+    nonlinear = sysid.fit(log, START, free=FREE, criterion="pem", method="ode")
+    assert nonlinear.criterion == "pem" and nonlinear.predictor_gain.shape == (4, 2)
+    for name in FREE:
+        a, b = float(getattr(nonlinear.params, name)), float(getattr(linear.params, name))
+        assert abs(a / b - 1) < 1e-3 and abs(a - b) < 0.2 * linear.std[name]

@@ -78,7 +78,8 @@ def register(commands) -> None:
                      help="what the fit minimises: oe (default: the simulation error, for "
                      "open-loop logs) or pem (the one-step prediction error of a Kalman "
                      "predictor whose gain is estimated too: consistent for logs taken in "
-                     "closed loop; linear model, --method zoh)")
+                     "closed loop; with --method ode the constant-gain extended predictor "
+                     "of the nonlinear model)")
     fit.add_argument("--folds", type=int, metavar="K",
                      help="refit on K contiguous blocks of the log (each log alone when there "
                      "are several) and flag a model error when they disagree beyond their "
