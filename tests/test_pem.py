@@ -295,3 +295,17 @@ def test_nonlinear_pem_agrees_with_linear_pem_where_the_models_agree(closed_loop
     for name in FREE:
         a, b = float(getattr(nonlinear.params, name)), float(getattr(linear.params, name))
         assert abs(a / b - 1) < 1e-3 and abs(a - b) < 0.2 * linear.std[name]
+
+
+def test_real_log_study_skips_cleanly_without_the_logs(tmp_path, monkeypatch, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "experiments" / "real_pem.py"
+    spec = importlib.util.spec_from_file_location("real_pem", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    monkeypatch.setattr(study.real_flexlink, "DEFAULT_DATA", tmp_path / "absent")
+    monkeypatch.setattr(study.second_rig, "DATA", tmp_path / "absent")
+    assert study.main([]) == 0
+    assert "skipped" in capsys.readouterr().out
