@@ -7,8 +7,8 @@ fits both criteria and reports what tells them apart on data nobody here generat
 
 - the spread of each parameter between the two splits (SRV02: first half → second and the
   reverse) or the two lab stations (second rig: fit on the first 5 s of each);
-- the held-out simulation FIT (``compare`` from an estimated initial state), and for PEM on
-  a linear model the held-out 1- and 10-step prediction FIT (``compare(horizon=K)``);
+- the held-out simulation FIT (``compare`` from an estimated initial state), and for PEM the
+  held-out 1- and 10-step prediction FIT (``compare(horizon=K)``);
 - the whiteness of the fitted residuals (OE) or innovations (PEM) and the fit's time.
 
 The logs are read from ``../shared/data/real/`` (they may not be redistributed); without
@@ -55,8 +55,7 @@ HORIZONS = (1, 10)
 
 def score(fitted: sysid.Experiment, held: sysid.Experiment, init: sysid.Params, *, plant,
           free, criterion: str, method: str) -> dict:
-    """One fit and its held-out scores, as JSON-ready numbers (K-step predictions for the
-    linear model only)."""
+    """One fit and its held-out scores, as JSON-ready numbers."""
     tick = time.perf_counter()
     result = sysid.fit(fitted, init, free=free, plant=plant, criterion=criterion,
                        method=method)
@@ -70,9 +69,9 @@ def score(fitted: sysid.Experiment, held: sysid.Experiment, init: sysid.Params, 
            "fit_percent": result.fit_percent[0],
            "held_out_simulation_fit_percent": simulated.fit_percent[0],
            "whiteness_p": {c: float(t.p_value) for c, t in result.whiteness[0].items()}}
-    if criterion == "pem" and method == "zoh":
+    if criterion == "pem":
         out["held_out_prediction_fit_percent"] = {
-            str(k): sysid.compare(held, result.params, plant=plant, horizon=k,
+            str(k): sysid.compare(held, result.params, plant=plant, method=method, horizon=k,
                                   predictor_gain=result.predictor_gain
                                   ).prediction_fit_percent[0]
             for k in HORIZONS}

@@ -20,6 +20,7 @@ import numpy as np
 from . import _export
 from .params import _FIELDS, PARAM_SCALES, Params
 from .plants import Plant
+from .prediction import extended_predictor_states
 from .simulate import effective_input, simulate_with_status
 from .zoh import discretize, zoh_outputs
 
@@ -247,7 +248,8 @@ def _innovations(z, init, units, data, problem: _Problem):
     an LTI system driven by u and each measured channel, on the blocked exact-ZOH product as
     a batch of 1 + m single-input systems, summed (superposition). The nonlinear one
     (``method="ode"``) runs the constant-gain extended predictor x̂_{k+1} = F(x̂_k, u_eff,k)
-    + L (y_k − C x̂_k), F one sample of the nonlinear model (:func:`_nonlinear_predictor`)."""
+    + L (y_k − C x̂_k), F one sample of the nonlinear model
+    (:func:`~sysid.prediction.extended_predictor_states`)."""
     params, starts = _unpack(z, init, units, data, problem)
     plant = problem.plant
     rows = [plant.output_names.index(name) for name in plant.measured]
@@ -262,8 +264,10 @@ def _innovations(z, init, units, data, problem: _Problem):
         ok = ok & (radius < PREDICTOR_RADIUS)
         applied = effective_input(params, u[0, :length])
         if problem.method == "ode":
-            predicted, ran = _nonlinear_predictor(params, applied, y[:, 0], x0[0], dt,
-                                                  gain, measure, problem)
+            states, ran = extended_predictor_states(
+                params, applied, y[:, 0], x0[0], dt, gain, measure, plant=plant,
+                coulomb_smoothing=problem.coulomb_smoothing)
+            predicted = states @ measure.T  # (N, m)
             ok = ok & ran
         else:
             drive = jnp.concatenate([applied[None], y[:, 0]])
@@ -278,56 +282,6 @@ def _innovations(z, init, units, data, problem: _Problem):
         error = (predicted.T - y[:, 0]) / scale  # (m, N)
         parts.extend(error[c] for c in range(len(rows)))
     return jnp.concatenate(parts), ok & jnp.all(jnp.isfinite(jnp.concatenate(parts)))
-
-
-def _nonlinear_predictor(params, applied, y, x0, dt, gain, measure, problem: _Problem):
-    """The predicted measured channels C x̂_k (N, m) of the constant-gain extended predictor
-    x̂_{k+1} = F(x̂_k, u_k) + L (y_k − C x̂_k), and whether every sample's solve met the
-    loop tolerances. F is one Tsit5 step across the sample with the input held (the ZOH),
-    as ``simulate(method="ode")`` takes it; where any step's error estimate misses the
-    tolerances the whole record is predicted again with an adaptive solve per sample."""
-    import diffrax
-
-    from .stepper import adaptive_step, tsit5_step
-    from .tolerances import DEFAULT_TOLERANCES
-
-    plant = problem.plant
-    coefficients = plant.coefficients(params)
-    rtol, atol = DEFAULT_TOLERANCES.rtol, DEFAULT_TOLERANCES.atol
-
-    def rates(state, u_k):
-        return jnp.stack(jnp.broadcast_arrays(*plant.rates(
-            coefficients, state, u_k, coulomb_smoothing=problem.coulomb_smoothing)))
-
-    def correct(state, y_k):  # state (n, 1): the innovation and its correction
-        innovation = y_k - measure @ state[:, 0]
-        return innovation, (gain @ innovation)[:, None]
-
-    def fixed(state, inputs):
-        u_k, y_k = inputs
-        innovation, correction = correct(state, y_k)
-        advanced, ratio = tsit5_step(rates, state, u_k, dt, rtol=rtol, atol=atol)
-        return advanced + correction, (y_k - innovation, ratio)
-
-    def adaptive_sample(carry, inputs):
-        state, failed = carry
-        u_k, y_k = inputs
-        innovation, correction = correct(state, y_k)
-        advanced, missed = adaptive_step(rates, state, u_k, dt, rtol=rtol, atol=atol,
-                                         max_steps=DEFAULT_TOLERANCES.max_steps,
-                                         adjoint=diffrax.ForwardMode())  # the fit's jacfwd
-        return (advanced + correction, failed | missed), y_k - innovation
-
-    inputs = (applied[:, None], y.T)  # u_k (1,) for the batch of one, y_k (m,)
-    _, (predicted, ratios) = jax.lax.scan(fixed, x0[:, None], inputs)
-
-    def adaptive():
-        (_, failed), values = jax.lax.scan(adaptive_sample, (x0[:, None], jnp.array(False)),
-                                           inputs)
-        return values, ~failed
-
-    return jax.lax.cond(jnp.all(ratios <= 1.0), lambda: (predicted, jnp.array(True)),
-                        adaptive)
 
 
 @functools.partial(jax.jit, static_argnames="problem")

@@ -8,20 +8,29 @@ alone. Written against the free run s_k from the same x̂_0 (s_{k+1} = Ad s_k + 
 that is ŷ_{k|k−K} = C (s_k + Ad^{K−1} d_{k−K+1}) with d_j = x̂_{j|j−1} − s_j (d_j = 0 for
 j ≤ 0): one pass of the predictor and one of the free run give every k at once. K = 1 is the
 one-step prediction (its errors are the innovations), K = ∞ the simulation.
+
+The nonlinear model (``method="ode"``) has the constant-gain extended predictor x̂_{k+1} =
+F(x̂_k, u_eff,k) + L (y_k − C x̂_k), F one sample of the model
+(:func:`extended_predictor_states`); its K-step prediction runs every x̂_{k−K+1|k−K} K − 1
+samples on the input, all of them as one batch of simulations.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
 from .errors import ArgumentError
+from .limits import MAX_STATE_SAMPLES, check_work
 from .params import Params
 from .plants import Plant, get_plant
-from .simulate import effective_input
+from .simulate import effective_input, simulate
+from .tolerances import DEFAULT_TOLERANCES
 from .zoh import discretize, zoh_states
 
 
@@ -61,19 +70,88 @@ def check_predictor_gain(gain: ArrayLike, plant: Plant) -> np.ndarray:
     return value
 
 
+def extended_predictor_states(params: Params, applied, y, x0, dt, gain, measure, *,
+                              plant: Plant, coulomb_smoothing: float):
+    """The states x̂_{k|k−1} (N, n) of the constant-gain extended predictor x̂_{k+1} =
+    F(x̂_k, u_k) + L (y_k − C x̂_k) from ``x0`` (n,), and whether every sample's solve met
+    the fit's tolerances. ``applied`` (N,) [V] is the voltage reaching the motor, ``y``
+    (m, N) the measured channels, ``gain`` L (n, m), ``measure`` C (m, n). F is one Tsit5
+    step across the sample with the input held (the ZOH), as ``simulate(method="ode")``
+    takes it; where any step's error estimate misses the tolerances the whole record is
+    predicted again with an adaptive solve per sample. Traceable (the fit differentiates
+    it in forward mode)."""
+    import diffrax
+
+    from .stepper import adaptive_step, tsit5_step
+
+    coefficients = plant.coefficients(params)
+    rtol, atol = DEFAULT_TOLERANCES.rtol, DEFAULT_TOLERANCES.atol
+
+    def rates(state, u_k):
+        return jnp.stack(jnp.broadcast_arrays(*plant.rates(
+            coefficients, state, u_k, coulomb_smoothing=coulomb_smoothing)))
+
+    def correction(state, y_k):  # state (n, 1): L times the innovation
+        return (gain @ (y_k - measure @ state[:, 0]))[:, None]
+
+    def fixed(state, inputs):
+        u_k, y_k = inputs
+        advanced, ratio = tsit5_step(rates, state, u_k, dt, rtol=rtol, atol=atol)
+        return advanced + correction(state, y_k), (state[:, 0], ratio)
+
+    def adaptive_sample(carry, inputs):
+        state, failed = carry
+        u_k, y_k = inputs
+        advanced, missed = adaptive_step(rates, state, u_k, dt, rtol=rtol, atol=atol,
+                                         max_steps=DEFAULT_TOLERANCES.max_steps,
+                                         adjoint=diffrax.ForwardMode())  # the fit's jacfwd
+        return (advanced + correction(state, y_k), failed | missed), state[:, 0]
+
+    inputs = (applied[:, None], y.T)  # u_k (1,) for the batch of one, y_k (m,)
+    _, (states, ratios) = jax.lax.scan(fixed, x0[:, None], inputs)
+
+    def adaptive():
+        (_, failed), values = jax.lax.scan(adaptive_sample, (x0[:, None], jnp.array(False)),
+                                           inputs)
+        return values, ~failed
+
+    return jax.lax.cond(jnp.all(ratios <= 1.0), lambda: (states, jnp.array(True)), adaptive)
+
+
+@functools.partial(jax.jit, static_argnames=("plant", "coulomb_smoothing"))
+def _extended_states(params, applied, y, x0, dt, gain, measure, *, plant, coulomb_smoothing):
+    return extended_predictor_states(params, applied, y, x0, dt, gain, measure, plant=plant,
+                                     coulomb_smoothing=coulomb_smoothing)
+
+
 def predict(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
             predictor_gain: ArrayLike, horizon: float, x0: ArrayLike,
-            plant: str | Plant | None = None) -> np.ndarray:
+            plant: str | Plant | None = None, method: str = "zoh",
+            coulomb_smoothing: float | None = None,
+            max_samples: float = MAX_STATE_SAMPLES) -> np.ndarray:
     """The measured channels predicted ``horizon`` K samples ahead, (N, m) [rad].
 
     ``u`` (N,) [V] is the logged command (the parameters' delay and bias are applied), ``y``
     (m, N) the measured channels of ``plant`` in its ``measured`` order, ``x0`` (n,) the
     predictor's and the free run's initial state, ``predictor_gain`` L (n, m), ``dt`` [s].
     Row k is ŷ_{k|k−K}; K = 1 gives the one-step predictions, ``math.inf`` the simulation.
-    Float64 needs ``jax_enable_x64``."""
+    ``method="ode"`` predicts with the nonlinear model (its extended predictor, and the
+    simulations from each predicted state; ``coulomb_smoothing`` as in
+    :func:`~sysid.simulate`; a batch past ``max_samples`` state samples is refused before
+    any work, :class:`~sysid.WorkLimitError`). Float64 needs ``jax_enable_x64``."""
+    from .model import COULOMB_SMOOTHING
+
     plant = get_plant(plant)
     horizon = check_horizon(horizon)
     gain = check_predictor_gain(predictor_gain, plant)
+    if method not in ("zoh", "ode"):
+        raise ArgumentError(f"method must be 'zoh' or 'ode', got {method!r}",
+                            argument="method")
+    smoothing = COULOMB_SMOOTHING if coulomb_smoothing is None else float(coulomb_smoothing)
+    if method == "ode":
+        return _predict_nonlinear(params, u, y, dt=dt, gain=gain, horizon=horizon, x0=x0,
+                                  plant=plant, coulomb_smoothing=smoothing,
+                                  max_samples=max_samples)
     dtype = jnp.result_type(float)
     y = jnp.asarray(y, dtype)
     applied = effective_input(params, jnp.asarray(u, dtype))
@@ -100,3 +178,52 @@ def predict(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
                                    correction[:correction.shape[0] - steps]])
         correction = shifted @ jnp.linalg.matrix_power(ad, steps).T
     return np.asarray((free + correction) @ measure.T)
+
+
+def _predict_nonlinear(params, u, y, *, dt, gain, horizon, x0, plant, coulomb_smoothing,
+                       max_samples):
+    """:func:`predict` for the nonlinear model: the extended predictor's states, then each
+    x̂_{j|j−1} run K − 1 samples on the logged input (one batch of simulations)."""
+    from .errors import SimulationError
+
+    dtype = jnp.result_type(float)
+    u = np.asarray(u, float)
+    y = np.asarray(y, float)
+    rows = [plant.output_names.index(name) for name in plant.measured]
+    measure = np.asarray(plant.output_matrix(params), float)[np.asarray(rows)]  # (m, n)
+    x0 = np.asarray(x0, float)
+    if horizon == math.inf:
+        x = np.asarray(simulate(params, u, dt=dt, x0=x0, method="ode", plant=plant,
+                                coulomb_smoothing=coulomb_smoothing).x)
+        return x @ measure.T
+    applied = effective_input(params, jnp.asarray(u, dtype))
+    states, ran = _extended_states(params, applied, jnp.asarray(y, dtype),
+                                   jnp.asarray(x0, dtype), jnp.asarray(dt, dtype),
+                                   jnp.asarray(gain, dtype), jnp.asarray(measure, dtype),
+                                   plant=plant, coulomb_smoothing=coulomb_smoothing)
+    if not bool(ran):
+        raise SimulationError("the extended predictor's solve failed on this record")
+    states = np.asarray(states)
+    samples = u.shape[0]
+    steps = int(min(horizon, samples + 1)) - 1
+    if steps == 0:
+        return states @ measure.T
+    # x̂_{k|k−K}: from x̂_{j|j−1}, j = k − K + 1, K − 1 samples on the logged input; the
+    # first K − 1 samples have no data behind them and are the free run from x0
+    free = np.asarray(simulate(params, u, dt=dt, x0=x0, method="ode", plant=plant,
+                               coulomb_smoothing=coulomb_smoothing).x)
+    predicted = free @ measure.T
+    if steps >= samples:
+        return predicted
+    starts = np.arange(1, samples - steps)  # j = 1 … N − K: predicts k = j + K − 1
+    check_work(float(starts.size) * (steps + 1) * plant.n_states, argument="horizon",
+               what=f"a {steps + 1}-step prediction of the nonlinear model over {samples} "
+               "samples", limit=max_samples)
+    # the windows carry the voltage as it reaches the motor (delay and bias applied once)
+    applied = np.asarray(applied, float)
+    windows = applied[starts[:, None] + np.arange(steps + 1)]  # (J, K); the last not applied
+    ahead = np.asarray(simulate(params.replace(u0=0.0, delay=0), windows, dt=dt,
+                                x0=states[starts], method="ode", plant=plant,
+                                coulomb_smoothing=coulomb_smoothing).x)
+    predicted[starts + steps] = ahead[:, steps] @ measure.T
+    return predicted

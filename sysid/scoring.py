@@ -9,7 +9,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import ArgumentError
 from .fit_problem import _measured, _records
 from .fit_result import _fit_percent, free_run
 from .identify import fit
@@ -54,18 +53,15 @@ def compare(
     With a finite ``horizon`` K (samples) each record is also predicted K samples ahead
     (:func:`sysid.prediction.predict`) by the innovations predictor of ``predictor_gain`` L
     (n, m; a prediction-error fit's ``predictor_gain``), from the same initial state, and
-    scored (``prediction_fit_percent``). Without a gain the model has no noise model and,
-    as in MATLAB, its K-step prediction is the simulation. Predictions need the linear
-    model (``method="zoh"``)."""
+    scored (``prediction_fit_percent``); with ``method="ode"`` by the nonlinear model's
+    extended predictor. Without a gain the model has no noise model and, as in MATLAB, its
+    K-step prediction is the simulation."""
     from .prediction import check_horizon, check_predictor_gain, predict
 
     plant = get_plant(plant)
     horizon = check_horizon(horizon)
     if predictor_gain is not None:
         predictor_gain = check_predictor_gain(predictor_gain, plant)
-        if method != "zoh" and horizon != math.inf:
-            raise ArgumentError("a K-step prediction needs the linear model (method='zoh'): "
-                                "there is no extended Kalman predictor", argument="method")
     records = _records(experiments)
     if estimate_x0:
         result = fit(records, params, free=(), method=method, warm_start_steps=0, ci="white",
@@ -93,7 +89,8 @@ def compare(
         else:
             predicted = predict(params, np.asarray(record.u, float), y, dt=float(record.dt),
                                 predictor_gain=predictor_gain, horizon=horizon, x0=x0,
-                                plant=plant)
+                                plant=plant, method=method,
+                                coulomb_smoothing=coulomb_smoothing)
         predictions.append(predicted)
         scores.append({c: _fit_percent(y[i], predicted[:, i])
                        for i, c in enumerate(plant.measured)})

@@ -220,10 +220,6 @@ def test_compare_scores_the_k_step_prediction_and_without_a_gain_the_simulation(
     with pytest.raises(sysid.ArgumentError) as info:
         sysid.compare(log, pem.params, horizon=5, predictor_gain=pem.predictor_gain[:3])
     assert info.value.argument == "predictor_gain"
-    with pytest.raises(sysid.ArgumentError) as info:
-        sysid.compare(log, pem.params, horizon=5, predictor_gain=pem.predictor_gain,
-                      method="ode")
-    assert info.value.argument == "method"
 
 
 def test_cli_compare_horizon_scores_the_prediction_of_a_pem_fit(pem_command, tmp_path, capsys):
@@ -309,3 +305,39 @@ def test_real_log_study_skips_cleanly_without_the_logs(tmp_path, monkeypatch, ca
     monkeypatch.setattr(study.second_rig, "DATA", tmp_path / "absent")
     assert study.main([]) == 0
     assert "skipped" in capsys.readouterr().out
+
+
+def test_nonlinear_k_step_prediction_runs_each_predicted_state_ahead():
+    """compare(method="ode", horizon=K): from each state of the extended predictor, K − 1
+    samples of simulate(method="ode") on the logged voltage, checked sample by sample; on a
+    hub with friction, delay and bias, so the windows must carry the voltage as applied."""
+    from sysid.prediction import extended_predictor_states
+    from sysid.simulate import effective_input
+
+    rough = Q.replace(Tc=0.01, Jh=2.084e-3, Beq=0.015, u0=0.05, delay=1)
+    log = control.closed_loop_log(rough, K_LQR, SQUARE[:300], torque_noise=TORQUE,
+                                  quantize=4096, seed=12)
+    result = sysid.fit(log, rough, free=(), criterion="pem", method="ode")
+    gain, x0 = result.predictor_gain, np.asarray(result.x0[0], float)
+    y = np.stack([log.theta, log.alpha])
+    horizon = 6
+    comparison = sysid.compare(log, rough, method="ode", horizon=horizon, predictor_gain=gain)
+    predicted = comparison.predictions[0]
+    x0 = np.asarray(comparison.x0[0], float)
+    c = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+    applied = np.asarray(effective_input(rough, log.u))
+    states, ran = extended_predictor_states(rough, applied, y, x0, DT, gain, c,
+                                            plant=sysid.FLEXJOINT,
+                                            coulomb_smoothing=sysid.COULOMB_SMOOTHING)
+    assert bool(ran)
+    states = np.asarray(states)
+    plain = rough.replace(u0=0.0, delay=0)
+    for k in (horizon - 1, 40, 151, 299):
+        j = k - horizon + 1
+        window = np.r_[applied[j:k], 0.0]
+        x = np.asarray(sysid.simulate(plain, window, dt=DT, x0=states[j], method="ode").x)
+        np.testing.assert_allclose(predicted[k], c @ x[-1], rtol=0, atol=1e-9)
+    one = sysid.compare(log, rough, method="ode", horizon=1, predictor_gain=gain)
+    np.testing.assert_allclose(one.predictions[0], states @ c.T, rtol=0, atol=1e-12)
+    scores = comparison.prediction_fit_percent[0]
+    assert scores["theta"] > comparison.fit_percent[0]["theta"]

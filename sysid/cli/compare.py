@@ -98,9 +98,6 @@ def run(args: argparse.Namespace) -> int:
     horizon = _horizon(args.horizon)
     if args.predictor is not None and horizon == math.inf:
         raise CommandError("--predictor makes K-step predictions: give --horizon K too")
-    if args.predictor is not None and args.method != "zoh":
-        raise CommandError("--predictor: K-step predictions need --method zoh (the linear "
-                           "model; there is no extended Kalman predictor)")
     gain = None if args.predictor is None else _predictor_gain(args.predictor, plant)
     records = read_logs(args.data, args, flag="DATA")
     inputs = [str(r.metadata.get("source", "")) for r in records]
