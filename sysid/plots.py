@@ -97,6 +97,7 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
                         label=f"θ residual, {other_label}")
             ax_res.plot(t, alpha - np.degrees(other[:, 1]), ":", color="tab:red",
                         label=f"α residual, {other_label}")
+            ax_theta.legend(loc="best")
             ax_alpha.legend(loc="best")
         ax_res.set_ylabel("residual [deg]")
         ax_res.set_xlabel("time t [s]")
