@@ -20,9 +20,9 @@ import numpy as np
 from . import _export
 from .params import _FIELDS, PARAM_SCALES, Params
 from .plants import Plant
-from .prediction import extended_predictor_states
+from .prediction import extended_predictor_states, linear_predictor
 from .simulate import effective_input, simulate_with_status
-from .zoh import discretize, zoh_outputs
+from .zoh import discretize
 
 PREDICTOR_RADIUS = 1.0 - 1e-6
 """A prediction-error fit keeps the predictor's poles (eigenvalues of Ad − L C) within this
@@ -244,9 +244,8 @@ def _innovations(z, init, units, data, problem: _Problem):
     innovations form from each record's estimated x̂_0, and whether every predictor is stable
     (the poles of Ad − L C at rest within :data:`PREDICTOR_RADIUS`) and ran.
 
-    The linear model (``method="zoh"``) runs x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k,
-    an LTI system driven by u and each measured channel, on the blocked exact-ZOH product as
-    a batch of 1 + m single-input systems, summed (superposition). The nonlinear one
+    The linear model (``method="zoh"``) runs x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k
+    (:func:`~sysid.prediction.linear_predictor`). The nonlinear one
     (``method="ode"``) runs the constant-gain extended predictor x̂_{k+1} = F(x̂_k, u_eff,k)
     + L (y_k − C x̂_k), F one sample of the nonlinear model
     (:func:`~sysid.prediction.extended_predictor_states`)."""
@@ -270,15 +269,8 @@ def _innovations(z, init, units, data, problem: _Problem):
             predicted = states @ measure.T  # (N, m)
             ok = ok & ran
         else:
-            drive = jnp.concatenate([applied[None], y[:, 0]])
-            columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): u's, then each y_c's
-            starts = jnp.concatenate([x0[:1], jnp.zeros((len(rows), x0.shape[-1]),
-                                                        x0.dtype)])
-            width = len(rows) + 1
-            predicted = jnp.sum(zoh_outputs(jnp.broadcast_to(closed, (width,) + closed.shape),
-                                            columns, jnp.broadcast_to(measure, (width,)
-                                                                      + measure.shape),
-                                            drive, starts), axis=0)  # (N, m)
+            predicted = linear_predictor(ad, bd, measure, gain, applied, y[:, 0], x0[0],
+                                         outputs=True)  # (N, m)
         error = (predicted.T - y[:, 0]) / scale  # (m, N)
         parts.extend(error[c] for c in range(len(rows)))
     return jnp.concatenate(parts), ok & jnp.all(jnp.isfinite(jnp.concatenate(parts)))

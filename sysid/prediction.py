@@ -31,7 +31,7 @@ from .params import Params
 from .plants import Plant, get_plant
 from .simulate import effective_input, simulate
 from .tolerances import DEFAULT_TOLERANCES
-from .zoh import discretize, zoh_states
+from .zoh import discretize, zoh_outputs, zoh_states
 
 
 def check_horizon(horizon: float) -> float:
@@ -68,6 +68,26 @@ def check_predictor_gain(gain: ArrayLike, plant: Plant) -> np.ndarray:
         raise ArgumentError("predictor_gain has values that are not finite",
                             argument="predictor_gain")
     return value
+
+
+def linear_predictor(ad, bd, measure, gain, applied, y, x0, *, outputs: bool = False):
+    """The one-step predictor x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k of the linear
+    model from ``x0`` (n,): its states x̂_{k|k−1} (N, n), or with ``outputs`` the predicted
+    channels C x̂_k (N, m) without forming the states. ``applied`` (N,) [V] is the voltage
+    reaching the motor, ``y`` (m, N) the measured channels, ``measure`` C (m, n), ``gain``
+    L (n, m). An LTI system driven by u and by each measured channel, it runs on the
+    blocked exact-ZOH products as a batch of 1 + m single-input systems, summed
+    (superposition). Traceable (the fit differentiates it)."""
+    closed = ad - gain @ measure
+    width = measure.shape[0] + 1
+    drives = jnp.concatenate([applied[None], y])  # (1 + m, N): u, then each y_c
+    columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): Bd, then L[:, c]
+    starts = jnp.concatenate([x0[None], jnp.zeros((width - 1, x0.shape[0]), x0.dtype)])
+    systems = jnp.broadcast_to(closed, (width,) + closed.shape)
+    if outputs:
+        rows = jnp.broadcast_to(measure, (width,) + measure.shape)
+        return jnp.sum(zoh_outputs(systems, columns, rows, drives, starts), axis=0)
+    return jnp.sum(zoh_states(systems, columns, drives, starts), axis=0)
 
 
 def extended_predictor_states(params: Params, applied, y, x0, dt, gain, measure, *,
@@ -162,15 +182,8 @@ def predict(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
     free = zoh_states(ad[None], bd[None], applied[None], x0[None])[0]  # (N, n): s_k
     if horizon == math.inf:
         return np.asarray(free @ measure.T)
-    gain = jnp.asarray(gain, dtype)
-    closed = ad - gain @ measure
-    channels = len(rows)
-    # superposition: the predictor is driven by u through Bd and by each y_c through L[:, c]
-    drives = jnp.concatenate([applied[None], y])  # (1 + m, N)
-    columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n)
-    starts = jnp.concatenate([x0[None], jnp.zeros((channels, x0.shape[0]), dtype)])
-    predicted = jnp.sum(zoh_states(jnp.broadcast_to(closed, (channels + 1,) + closed.shape),
-                                   columns, drives, starts), axis=0)  # (N, n): x̂_{k|k−1}
+    predicted = linear_predictor(ad, bd, measure, jnp.asarray(gain, dtype), applied, y,
+                                 x0)  # (N, n): x̂_{k|k−1}
     steps = int(min(horizon, free.shape[0] + 1)) - 1  # K − 1 samples on the input alone
     correction = predicted - free  # d_k
     if steps:
