@@ -13,7 +13,7 @@ import numpy as np
 
 import sysid
 
-from ..prediction import check_predictor_gain
+from ..prediction import check_horizon, check_predictor_gain
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -64,16 +64,12 @@ def register(commands) -> None:
 
 
 def _horizon(text: str) -> float:
-    if text.strip().lower() in ("inf", "infinity"):
-        return math.inf
+    """--horizon as :func:`~sysid.prediction.check_horizon` takes it (one rule for both)."""
     try:
-        value = int(text)
-    except ValueError:
+        return check_horizon(float(text))
+    except (ValueError, sysid.ArgumentError):
         raise CommandError(f"--horizon {text!r}: write a whole number of samples >= 1, or "
                            "inf") from None
-    if value < 1:
-        raise CommandError(f"--horizon {text!r}: write a whole number of samples >= 1, or inf")
-    return float(value)
 
 
 def _predictor_gain(path: str, plant) -> np.ndarray:
