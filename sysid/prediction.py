@@ -31,7 +31,7 @@ from .params import Params
 from .plants import Plant, get_plant
 from .simulate import effective_input, simulate
 from .tolerances import DEFAULT_TOLERANCES
-from .zoh import discretize, zoh_outputs, zoh_states
+from .zoh import discretize, zoh_response, zoh_states
 
 
 def check_horizon(horizon: float) -> float:
@@ -75,19 +75,14 @@ def linear_predictor(ad, bd, measure, gain, applied, y, x0, *, outputs: bool = F
     model from ``x0`` (n,): its states x̂_{k|k−1} (N, n), or with ``outputs`` the predicted
     channels C x̂_k (N, m) without forming the states. ``applied`` (N,) [V] is the voltage
     reaching the motor, ``y`` (m, N) the measured channels, ``measure`` C (m, n), ``gain``
-    L (n, m). An LTI system driven by u and by each measured channel, it runs on the
-    blocked exact-ZOH products as a batch of 1 + m single-input systems, summed
-    (superposition). Traceable (the fit differentiates it)."""
+    L (n, m). One system driven through 1 + m inputs, u and each measured channel, on the
+    blocked exact-ZOH products (:func:`~sysid.zoh.zoh_response`). Traceable (the fit
+    differentiates it)."""
     closed = ad - gain @ measure
-    width = measure.shape[0] + 1
-    drives = jnp.concatenate([applied[None], y])  # (1 + m, N): u, then each y_c
-    columns = jnp.concatenate([bd[None], gain.T])  # (1 + m, n): Bd, then L[:, c]
-    starts = jnp.concatenate([x0[None], jnp.zeros((width - 1, x0.shape[0]), x0.dtype)])
-    systems = jnp.broadcast_to(closed, (width,) + closed.shape)
-    if outputs:
-        rows = jnp.broadcast_to(measure, (width,) + measure.shape)
-        return jnp.sum(zoh_outputs(systems, columns, rows, drives, starts), axis=0)
-    return jnp.sum(zoh_states(systems, columns, drives, starts), axis=0)
+    inputs = jnp.concatenate([bd[:, None], gain], -1)  # (n, 1 + m): Bd, then L
+    drives = jnp.concatenate([applied[None], y]).T[None]  # (1, N, 1 + m)
+    return zoh_response(closed, inputs, drives, x0[None],
+                        measure if outputs else None)[0]
 
 
 def extended_predictor_states(params: Params, applied, y, x0, dt, gain, measure, *,

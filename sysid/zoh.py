@@ -11,6 +11,8 @@ issue 36799).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -77,8 +79,15 @@ def expm(m: ArrayLike) -> Array:
 def discretize(params: Params, dt: ArrayLike, *, plant: str | Plant | None = None
                ) -> tuple[Array, Array]:
     """Exact ZOH discretisation (:func:`zoh_matrices`) of the plant's linear model about its
-    rest state: ``Ad`` (..., n, n) and ``Bd`` (..., n)."""
-    lin = get_plant(plant).linear_model(params, gravity=True)
+    rest state: ``Ad`` (..., n, n) and ``Bd`` (..., n). Compiled once per plant and shape:
+    called outside a trace, the expm's scans would otherwise be compiled on every call
+    (0.2–0.5 s each, measured)."""
+    return _discretize(params, dt, get_plant(plant))
+
+
+@functools.partial(jax.jit, static_argnames="plant")
+def _discretize(params: Params, dt: ArrayLike, plant: Plant) -> tuple[Array, Array]:
+    lin = plant.linear_model(params, gravity=True)
     ad, bd = zoh_matrices(lin.A, lin.B, dt)
     return ad, bd[..., 0]
 
@@ -181,3 +190,45 @@ def zoh_outputs(ad: Array, bd: Array, output_matrix: Array, u: Array, x0: Array)
     outputs = output_matrix.shape[-2]
     return _blocked_product(starts, u_blocks, rhs.reshape(-1, size + length, length * outputs),
                             u.shape[-1])
+
+
+def zoh_response(ad: Array, b: Array, drives: Array, x0: Array,
+                 output_matrix: Array | None = None) -> Array:
+    """States (B, N, n), or with ``output_matrix`` C (p, n) the outputs C x (B, N, p), of
+    x_{k+1} = Ad x_k + B w_k from ``x0`` (B, n) under the drives ``w`` (B, N, q): one system,
+    ``ad`` (n, n) and ``b`` (n, q), shared by the whole batch and driven through q inputs.
+
+    The multi-input form of :func:`zoh_states`: its operators (the powers Ad^i, i < L, and
+    the Markov parameters Ad^i B) are built once, not once per input, so q inputs cost one
+    (n + L·q) × (L·p) product. It runs the one-step predictor, whose inputs are u and each
+    measured channel, and the sensitivities of a prediction-error fit (B = I, one drive per
+    unknown)."""
+    size = ad.shape[-1]
+    batch, samples, width = drives.shape
+    length = block_length(samples)
+    n_blocks = -(-samples // length)
+    blocks = jnp.pad(drives, ((0, 0), (0, n_blocks * length - samples), (0, 0)))
+    blocks = blocks.reshape(batch, n_blocks, length, width)
+    powers, _, ad_block = _block_operators(ad[None], jnp.zeros((1, size), ad.dtype), length)
+    powers, ad_block = powers[0], ad_block[0]  # (L, n, n), (n, n)
+    markov = jnp.einsum("irc,cq->irq", powers, b)  # (L, n, q): Ad^i B
+    ends = jnp.einsum("jrq,bkjq->bkr", markov[::-1], blocks)  # a block's end from rest
+
+    def chain(start, end):  # start, end (n, B)
+        return jnp.stack([sum(ad_block[r, c] * start[c] for c in range(size))
+                          for r in range(size)]) + end, start
+
+    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
+    starts = jnp.transpose(starts, (2, 0, 1))  # (B, nb, n)
+    rows = jnp.eye(size, dtype=ad.dtype) if output_matrix is None else output_matrix
+    outputs = rows.shape[0]
+    c_powers = jnp.einsum("on,inc->cio", rows, powers)  # (n, L, p): C Ad^i
+    c_markov = jnp.einsum("on,inq->iqo", rows, markov)  # (L, q, p): C Ad^i B
+    lag = jnp.arange(length)[:, None] - 1 - jnp.arange(length)[None, :]  # i − 1 − j
+    forced = jnp.where((lag >= 0)[:, :, None, None], c_markov[jnp.clip(lag, 0, None)], 0.0)
+    forced = forced.transpose(1, 2, 0, 3)  # (L_j, q, L_i, p): step i's response to w_j
+    rhs = jnp.concatenate([c_powers.reshape(size, length * outputs),
+                           forced.reshape(length * width, length * outputs)])
+    lhs = jnp.concatenate([starts, blocks.reshape(batch, n_blocks, length * width)], -1)
+    out = (lhs.reshape(-1, lhs.shape[-1]) @ rhs).reshape(batch, n_blocks * length, outputs)
+    return out[:, :samples]

@@ -139,6 +139,39 @@ def test_zoh_blocking_is_exact_for_any_length(n):
     np.testing.assert_allclose(traj.x, np.array(expected), rtol=1e-12, atol=1e-13)
 
 
+@pytest.mark.parametrize("n", [1, 26, 1013])
+def test_multi_input_response_matches_the_recursion(n):
+    from sysid.zoh import zoh_response
+
+    rng = np.random.default_rng(n)
+    ad, bd = (np.asarray(a) for a in sysid.discretize(V, DT))
+    b = np.column_stack([bd, rng.normal(size=(4, 2))])  # three inputs, as the predictor's
+    c = rng.normal(size=(2, 4))
+    w = rng.normal(size=(3, n, 3))
+    x0 = rng.normal(size=(3, 4))
+    x = np.empty((3, n, 4))
+    x[:, 0] = x0
+    for k in range(n - 1):
+        x[:, k + 1] = x[:, k] @ ad.T + w[:, k] @ b.T
+    states = zoh_response(jnp.asarray(ad), jnp.asarray(b), jnp.asarray(w), jnp.asarray(x0))
+    outputs = zoh_response(jnp.asarray(ad), jnp.asarray(b), jnp.asarray(w), jnp.asarray(x0),
+                           jnp.asarray(c))
+    np.testing.assert_allclose(states, x, rtol=0, atol=1e-12 * np.max(np.abs(x)))
+    np.testing.assert_allclose(outputs, x @ c.T, rtol=0, atol=1e-12 * np.max(np.abs(x @ c.T)))
+
+
+def test_discretize_called_outside_a_trace_compiles_once():
+    from sysid.zoh import _discretize
+
+    sysid.discretize(V, DT)
+    before = _discretize._cache_size()
+    ad, _ = sysid.discretize(V.replace(Ks=1.3 * V.Ks), 0.5 * DT)
+    assert _discretize._cache_size() == before
+    np.testing.assert_allclose(ad, scipy.linalg.expm(
+        np.asarray(sysid.linearize(V.replace(Ks=1.3 * V.Ks)).A) * 0.5 * DT), rtol=1e-12,
+        atol=1e-14)
+
+
 def test_ode_equals_zoh_without_gravity_and_at_small_amplitude():
     u = _ramp_input(800)
     flat = V.replace(g=0.0)
