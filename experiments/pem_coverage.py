@@ -90,8 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     for torque in levels:
         runs = [one_seed(1000 + s, torque, args.white) for s in range(args.seeds)]
         level = {c: summary(runs, c) for c in ("oe", "pem")}
+        level["pem_over_oe_time"] = float(np.median([r["pem"]["seconds"] / r["oe"]["seconds"]
+                                                     for r in runs]))
         document["levels"][str(torque)] = level
-        for c, s in level.items():
+        print(f"torque {torque:g} N m: PEM / OE time, median over seeds "
+              f"{level['pem_over_oe_time']:.2f}", flush=True)
+        for c in ("oe", "pem"):
+            s = level[c]
             coverage = ", ".join(f"{n} {v:.0f} %" for n, v in s["coverage_percent"].items())
             print(f"torque {torque:g} N m, {c}: worst error mean "
                   f"{s['mean_worst_error_percent']:.2f} % "

@@ -173,11 +173,12 @@ def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
     :class:`FitResult`. The periods counted are those of the plant's slowest oscillatory
     pole pair (the arm mode)."""
     reasons = []
-    for i, fits in enumerate(result.fit_percent):
+    what = "one-step prediction FIT" if result.criterion == "pem" else "FIT"
+    for i, fits in enumerate(result.criterion_fit_percent):
         for channel, value in fits.items():
             if not value >= min_fit_percent:
                 where = f" on record {i + 1}" if len(result.fit_percent) > 1 else ""
-                reasons.append(f"FIT of {channel} is {value:.1f} %{where}, below "
+                reasons.append(f"{what} of {channel} is {value:.1f} %{where}, below "
                                f"{min_fit_percent:g} %")
     pairs = modes(result.params, plant=plant).pair_hz
     frequency = float(pairs[0]) if pairs.size else math.nan

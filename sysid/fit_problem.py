@@ -308,18 +308,20 @@ class _Objective(NamedTuple):
         return _export.call(_linearize, {"problem": self.problem}, z, self.init, self.units,
                             self.data, self.weight)
 
-    def cost(self, z) -> tuple[float, jnp.ndarray | None]:
-        """½‖r‖² and r, or (inf, None) where the simulation failed or went non-finite."""
+    def cost(self, z) -> tuple[float, np.ndarray | None]:
+        """½‖r‖² and r (on the host), or (inf, None) where the simulation failed or went
+        non-finite."""
         r, ok = _export.call(_residuals, {"problem": self.problem}, z, self.init, self.units,
                              self.data, self.weight)
+        r = np.asarray(r)
         value = 0.5 * float(r @ r)
         if not (bool(ok) and math.isfinite(value)):
             return math.inf, None
         return value, r
 
-    def project(self, z):
-        """Clip the parameter coordinates of z into their bounds."""
+    def project(self, z) -> np.ndarray:
+        """z (on the host) with its parameter coordinates clipped into their bounds."""
         z = np.array(z, dtype=float)
         n_free = len(self.z_lower)
         z[:n_free] = np.clip(z[:n_free], self.z_lower, self.z_upper)
-        return jax.device_put(z)
+        return z

@@ -55,12 +55,12 @@ class FitResult(NamedTuple):
     in log, then the estimated states.
 
     ``verdict`` is ``"ok"`` or ``"suspect"``; ``suspect_reasons`` says why: a channel's FIT
-    below ``min_fit_percent`` on some record, a free parameter outside its documented
-    physical range (:data:`~sysid.params.PARAM_RANGES`), one that moved more than
-    :data:`~sysid.fit_checks.SUSPECT_FACTOR` times from its start, or a record spanning
-    fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of the fitted arm mode. A
-    suspect fit "converged" to something the data do not support; do not use its parameters
-    without looking.
+    (:attr:`criterion_fit_percent`) below ``min_fit_percent`` on some record, a free
+    parameter outside its documented physical range (:data:`~sysid.params.PARAM_RANGES`),
+    one that moved more than :data:`~sysid.fit_checks.SUSPECT_FACTOR` times from its
+    start, or a record spanning fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of
+    the fitted arm mode. A suspect fit "converged" to something the data do not support; do
+    not use its parameters without looking.
 
     ``ci_method`` is the covariance the intervals come from (``"white"`` or ``"hac"``:
     :mod:`sysid.covariance`), ``effective_samples`` each record's channels' effective
@@ -72,10 +72,13 @@ class FitResult(NamedTuple):
 
     ``criterion`` is what the fit minimised (``"oe"`` or ``"pem"``). A prediction-error fit
     also holds ``predictor_gain`` L (n × m: states by measured channels) and
-    ``innovation_std``, each record's channels' rms one-step prediction error [rad]; its
+    ``innovation_std``, each record's channels' rms one-step prediction error [rad], and
+    ``prediction_fit_percent``, each record's channels' FIT of the one-step prediction; its
     ``whiteness`` (and the ``ci="auto"`` choice) then tests the innovations, which are white
     when the model and its noise model are right, while ``fit_percent`` stays the free-run
-    simulation's.
+    simulation's. The free run of a closed-loop record drifts with the disturbances the
+    loop rejected, whatever the parameters, so a prediction-error fit is judged (its retry
+    and the FIT check of the verdict) on the one-step FIT, as MATLAB's ``pem`` reports it.
     """
 
     params: Params
@@ -106,6 +109,13 @@ class FitResult(NamedTuple):
     criterion: str = "oe"
     predictor_gain: Any = None  # pem: the innovations gain L (n, m)
     innovation_std: list[dict[str, float]] = []  # pem: each record's channels' rms [rad]
+    prediction_fit_percent: list[dict[str, float]] = []  # pem: one-step FIT per record
+
+    @property
+    def criterion_fit_percent(self) -> list[dict[str, float]]:
+        """The FIT of what the fit minimised, per record and channel: the free-run
+        simulation's (``"oe"``) or the one-step prediction's (``"pem"``)."""
+        return self.prediction_fit_percent if self.criterion == "pem" else self.fit_percent
 
     def to_dict(self) -> dict[str, Any]:
         """The result as JSON-ready values (what ``sysid fit`` writes to result.json): each
@@ -147,6 +157,11 @@ class FitResult(NamedTuple):
             "predictor_gain": (None if self.predictor_gain is None else
                                np.asarray(self.predictor_gain, dtype=float).tolist()),
             "innovation_std_per_record": self.innovation_std or None,
+            "prediction_fit_percent": ({c: float(np.mean([f[c] for f in
+                                                          self.prediction_fit_percent]))
+                                        for c in self.prediction_fit_percent[0]}
+                                       if self.prediction_fit_percent else None),
+            "prediction_fit_percent_per_record": self.prediction_fit_percent or None,
         }
 
 
@@ -182,18 +197,22 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     scores = [free_run(params, seg.u_full, seg.y_full, seg.dt, x0[0], method,
                        coulomb_smoothing, plant) for seg, x0 in zip(segs, starts, strict=True)]
     states, fits, white = (list(column) for column in zip(*scores, strict=True))
-    innovation_std = []
+    innovation_std, prediction_fits = [], []
     if criterion == "pem":  # the innovations are the residuals; test those for whiteness
         white, k = [], 0
         for seg in segs:
-            record, spread = {}, {}
+            record, spread, predicted = {}, {}, {}
             for i, c in enumerate(plant.measured):
                 block = rn[edges[k]:edges[k + 1]]
                 record[c] = whiteness(block, lags=min(25, block.size - 3))
-                spread[c] = float(np.sqrt(np.mean(block ** 2)) * np.asarray(seg.scale)[i, 0])
+                error = block * float(np.asarray(seg.scale)[i, 0])  # [rad]
+                spread[c] = float(np.sqrt(np.mean(error ** 2)))
+                measured = np.asarray(seg.y_full)[i]
+                predicted[c] = _fit_percent(measured, measured + error)
                 k += 1
             white.append(record)
             innovation_std.append(spread)
+            prediction_fits.append(predicted)
     matrix = np.asarray(plant_output_matrix(plant, params))
     effective = [{c: effective_samples(np.asarray(seg.y_full)[i]
                                        - x @ matrix[plant.output_names.index(c)])
@@ -263,6 +282,7 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
         segments=[int(seg.u.shape[0]) for seg in segs], identifiability=ident,
         plant=plant.spec, ci_method=ci, effective_samples=effective,
         hac_bandwidth=bandwidths, criterion=criterion, innovation_std=innovation_std,
+        prediction_fit_percent=prediction_fits,
     )
 
 

@@ -295,7 +295,7 @@ def fit(
     descent = descend(warm_start_steps)
     result = summarise(*descent)
     if retry_warm and (not result.converged or any(
-            not value >= min_fit_percent for fits in result.fit_percent
+            not value >= min_fit_percent for fits in result.criterion_fit_percent
             for value in fits.values())):
         try:
             retried = descend(ODE_WARM_START_STEPS)
@@ -484,6 +484,7 @@ def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free:
     converged). The parameter coordinates at the indices ``held`` do not move (their
     Jacobian columns are dropped), so one compiled objective serves fits of subsets."""
     active = np.setdiff1d(np.arange(np.size(z)), np.asarray(held, dtype=int))
+    z = np.asarray(z, dtype=float)  # on the host: each trial is one transfer, not a dozen ops
     damping = 1e-3
     converged = False
     iterations = 0
@@ -507,7 +508,7 @@ def _levenberg_marquardt(objective: _Objective, z, current: float, r, *, n_free:
             if largest > 1.0:
                 step = step / largest
             trial = objective.project(z + step)
-            step = np.asarray(trial - z)
+            step = trial - z
             value, r_trial = objective.cost(trial)
             if value < current:
                 decrease = (current - value) / max(current, 1e-300)

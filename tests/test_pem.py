@@ -70,11 +70,19 @@ def test_pem_innovations_are_the_predictor_written_out(closed_loop_fits):
     rms = np.sqrt(np.mean(errors ** 2, axis=1))
     assert pem.innovation_std[0]["theta"] == pytest.approx(rms[0], rel=1e-6)
     assert pem.innovation_std[0]["alpha"] == pytest.approx(rms[1], rel=1e-6)
+    for i, channel in enumerate(("theta", "alpha")):
+        expected = 100 * (1 - np.linalg.norm(errors[i]) / np.linalg.norm(y[i] - y[i].mean()))
+        assert pem.prediction_fit_percent[0][channel] == pytest.approx(expected, rel=1e-9)
     # one step ahead beats the free run by far on a disturbed loop
     free_run = np.asarray(pem.states[0])[:, 0]
     assert rms[0] < 0.2 * np.sqrt(np.mean((log.theta - free_run) ** 2))
+    # the verdict judges the fit on what it minimised, the one-step FIT
+    assert pem.criterion_fit_percent == pem.prediction_fit_percent
+    assert not any("FIT" in reason for reason in pem.suspect_reasons)
     document = json.loads(json.dumps(pem.to_dict()))
     assert document["criterion"] == "pem" and len(document["predictor_gain"]) == 4
+    assert document["prediction_fit_percent"]["theta"] == pytest.approx(
+        pem.prediction_fit_percent[0]["theta"])
 
 
 def test_pem_removes_most_of_the_closed_loop_bias_of_output_error(closed_loop_fits):
@@ -341,3 +349,14 @@ def test_nonlinear_k_step_prediction_runs_each_predicted_state_ahead():
     np.testing.assert_allclose(one.predictions[0], states @ c.T, rtol=0, atol=1e-12)
     scores = comparison.prediction_fit_percent[0]
     assert scores["theta"] > comparison.fit_percent[0]["theta"]
+
+
+def test_a_pem_fit_is_suspect_on_a_poor_one_step_fit_not_on_its_free_run(closed_loop_fits):
+    from sysid.fit_checks import suspect_reasons
+
+    log, _, pem = closed_loop_fits[0]
+    drifting = pem._replace(fit_percent=[{"theta": -40.0, "alpha": 90.0}])
+    assert not any("FIT" in r for r in suspect_reasons(drifting, START, log))
+    poor = pem._replace(prediction_fit_percent=[{"theta": 99.0, "alpha": 20.0}])
+    reasons = suspect_reasons(poor, START, log)
+    assert any(r.startswith("one-step prediction FIT of alpha is 20.0 %") for r in reasons)

@@ -243,8 +243,9 @@ def _print_fit_summary(result, validation) -> None:
     if result.criterion == "pem":
         spread = "; ".join(", ".join(f"{c} {math.degrees(v):.3g} deg" for c, v in r.items())
                            for r in result.innovation_std)
-        print(f"prediction error: rms one-step innovations {spread} (predictor gain L in "
-              "result.json)")
+        predicted = "; ".join(fit_cells(f) for f in result.prediction_fit_percent)
+        print(f"prediction error: one-step FIT {predicted}; rms innovations {spread} "
+              "(predictor gain L in result.json)")
     for i, fit_white in enumerate(result.whiteness):
         coloured = [c for c, test in fit_white.items() if not test.white]
         if coloured:
