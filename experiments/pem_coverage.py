@@ -1,18 +1,21 @@
 """OE against PEM on closed-loop synthetic logs, over many seeds (issue 18's bias table and
 coverage).
 
-Each seed's log is ``control.closed_loop_log`` of ``quanser2010`` under its LQR gains: ±20°
-square steps of 1 s, 5000 samples at 2 ms, a white hub torque of the given level held over
-each sample, the 50 Hz dirty derivative in the loop and 4096-count encoders (or, with
-``--white``, white encoder noise of one count's standard deviation, 4.4e-4 rad, instead of
-the quantiser). Each log is fitted by output error and by prediction error from the same
-start (Ks ×0.8, Jl ×1.2, Km ×1.1, Kt ×0.9; free Ks, Jl, Km, Kt), and the script reports per
-criterion and level: the mean and largest worst-parameter error, how often each 95 %
-interval holds the truth, how often the residuals (OE) or innovations (PEM) pass the
-whiteness test, and the fits' median times.
+Each seed's log is ``control.closed_loop_log`` of ``quanser2010`` under its LQR gains, the
+reference either ±20° square steps of 1 s (``--reference squares``, five steps in the
+record) or random steps (``--reference steps``: a new level, uniform in ±20°, every 0.1 s:
+the richer excitation an identification run would use), 5000 samples at 2 ms, a white hub
+torque of the given level held over each sample, the 50 Hz dirty derivative in the loop and
+4096-count encoders (or, with ``--white``, white encoder noise of one count's standard
+deviation, 4.4e-4 rad, instead of the quantiser). Each log is fitted by output error and by
+prediction error from the same start (Ks ×0.8, Jl ×1.2, Km ×1.1, Kt ×0.9; free Ks, Jl, Km,
+Kt), and the script reports per criterion and level: the mean and largest worst-parameter
+error, how often each 95 % interval holds the truth, how often the residuals (OE) or
+innovations (PEM) pass the whiteness test, the fits' median times and the median over
+seeds of the PEM / OE time ratio.
 
     python experiments/pem_coverage.py [--seeds 100] [--torques 0.005,0.0125,0.03] [--white]
-                                       [--json FILE]
+                                       [--reference squares|steps] [--json FILE]
 """
 
 from __future__ import annotations
@@ -44,9 +47,16 @@ def square() -> np.ndarray:
     return np.radians(20.0) * np.sign(np.sin(2 * np.pi * 0.5 * t + 1e-9))
 
 
-def one_seed(seed: int, torque: float, white: bool) -> dict:
+def random_steps(seed: int, hold: int = 50) -> np.ndarray:
+    """A new hub level, uniform in ±20°, every ``hold`` samples (its own random stream)."""
+    levels = np.random.default_rng([seed, 1]).uniform(-20.0, 20.0, -(-SAMPLES // hold))
+    return np.radians(np.repeat(levels, hold)[:SAMPLES])
+
+
+def one_seed(seed: int, torque: float, white: bool, reference: str = "squares") -> dict:
     noise = dict(noise=COUNT / np.sqrt(12)) if white else dict(quantize=4096)
-    log = control.closed_loop_log(TRUTH, np.asarray(control.lqr(TRUTH)), square(),
+    target = square() if reference == "squares" else random_steps(seed)
+    log = control.closed_loop_log(TRUTH, np.asarray(control.lqr(TRUTH)), target,
                                   torque_noise=torque, seed=seed, **noise)
     out = {}
     for criterion in ("oe", "pem"):
@@ -83,12 +93,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="hub torque levels [N m per sample], comma-separated")
     parser.add_argument("--white", action="store_true",
                         help="white encoder noise instead of the 4096-count quantiser")
+    parser.add_argument("--reference", choices=("squares", "steps"), default="squares",
+                        help="the loop's reference: 1 s squares or 0.1 s random steps")
     parser.add_argument("--json", help="write every number here")
     args = parser.parse_args(argv)
     levels = [float(v) for v in args.torques.split(",")]
-    document = {"seeds": args.seeds, "white": args.white, "levels": {}}
+    document = {"seeds": args.seeds, "white": args.white, "reference": args.reference,
+                "levels": {}}
     for torque in levels:
-        runs = [one_seed(1000 + s, torque, args.white) for s in range(args.seeds)]
+        runs = [one_seed(1000 + s, torque, args.white, args.reference)
+                for s in range(args.seeds)]
         level = {c: summary(runs, c) for c in ("oe", "pem")}
         level["pem_over_oe_time"] = float(np.median([r["pem"]["seconds"] / r["oe"]["seconds"]
                                                      for r in runs]))
