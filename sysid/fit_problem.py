@@ -314,7 +314,8 @@ class _Objective(NamedTuple):
         r, ok = _export.call(_residuals, {"problem": self.problem}, z, self.init, self.units,
                              self.data, self.weight)
         r = np.asarray(r)
-        value = 0.5 * float(r @ r)
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverged trial: inf, refused
+            value = 0.5 * float(r @ r)
         if not (bool(ok) and math.isfinite(value)):
             return math.inf, None
         return value, r

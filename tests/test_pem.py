@@ -102,6 +102,28 @@ def test_pem_removes_most_of_the_closed_loop_bias_of_output_error(closed_loop_fi
             assert pem_fit.whiteness[0][channel].fraction_outside <= 0.2
 
 
+def test_on_a_richly_excited_loop_pem_meets_the_bias_targets():
+    """Issue 18's targets on the excitation of an identification run (a new ±20° level every
+    0.1 s, experiments/pem_coverage.py --reference steps), 0.03 N m, four logs: OE biased by
+    several percent, PEM within 1 % on average and under a third of OE's error, with its
+    intervals covering. Measured: OE 1.9-7.6 % (mean 4.6), PEM 0.74-1.08 % (mean 0.88),
+    14 of 16 intervals; over 100 seeds OE 4.4 %, PEM 0.91 %, coverage 94-95 %."""
+    oe, pem, covered = [], [], 0
+    for seed in SEEDS:
+        levels = np.random.default_rng([seed, 1]).uniform(-20.0, 20.0, N // 50)
+        log = control.closed_loop_log(Q, K_LQR, np.radians(np.repeat(levels, 50)),
+                                      torque_noise=TORQUE, quantize=4096, seed=seed)
+        oe.append(worst_error_pct(sysid.fit(log, START, free=FREE)))
+        fitted = sysid.fit(log, START, free=FREE, criterion="pem")
+        pem.append(worst_error_pct(fitted))
+        covered += sum(fitted.ci95[n][0] <= float(getattr(Q, n)) <= fitted.ci95[n][1]
+                       for n in FREE)
+    assert np.mean(oe) > 3.0
+    assert np.mean(pem) <= 1.0 and max(pem) < 1.5
+    assert np.mean(pem) <= np.mean(oe) / 3
+    assert covered >= 13
+
+
 def test_with_white_encoder_noise_pem_is_within_one_percent_with_white_innovations():
     """Where the noise model holds (white encoder noise instead of quantisation, a small hub
     torque) the predictor is the right one: PEM within 1 % on each log and closer than OE,
