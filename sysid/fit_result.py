@@ -241,7 +241,7 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
                 meat += inflate * float(np.mean(rn[row] ** 2)) * (block.T @ block)
     ident = _identifiability(jac[:edges[-1], interior], tuple(free[i] for i in interior),
                              identifiability_tolerance)
-    _, s, vt = np.linalg.svd(jac_kept, full_matrices=False)
+    s, vt = _singular(jac_kept)
     keep = s > identifiability_tolerance * s[0] if s.size else s > 0
     inv = (vt[keep].T / s[keep] ** 2) @ vt[keep]
     kept_cov = inv @ meat @ inv
@@ -286,6 +286,13 @@ def _summarise(z, r, loss, jac_z, unpack, *, segs, free, coordinates,
     )
 
 
+def _singular(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The singular values and right singular vectors (rows) of a tall ``a`` (N, p), from
+    its QR factor R (p, p): those of R are a's, at half the time of a's own SVD."""
+    _, s, vt = np.linalg.svd(np.linalg.qr(a, mode="r"), full_matrices=False)
+    return s, vt
+
+
 def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -> Identifiability:
     if not free:
         return Identifiability(np.zeros(0), 1.0, tolerance, [])
@@ -294,7 +301,7 @@ def _identifiability(jac: np.ndarray, free: tuple[str, ...], tolerance: float) -
         zero = [free[i] for i in np.flatnonzero(norms == 0)]
         s = np.linalg.svd(jac, compute_uv=False)
         return Identifiability(s, math.inf, tolerance, [{name: 1.0} for name in zero])
-    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    s, vt = _singular(jac)
     condition = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
     combos = []
     for k in np.flatnonzero(s < tolerance * s[0]):

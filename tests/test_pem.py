@@ -382,3 +382,37 @@ def test_a_pem_fit_is_suspect_on_a_poor_one_step_fit_not_on_its_free_run(closed_
     poor = pem._replace(prediction_fit_percent=[{"theta": 99.0, "alpha": 20.0}])
     reasons = suspect_reasons(poor, START, log)
     assert any(r.startswith("one-step prediction FIT of alpha is 20.0 %") for r in reasons)
+
+
+def test_pem_on_two_closed_loop_records_of_the_two_mode_link():
+    """The protocol's other plant, two records sharing one predictor gain, each with its own
+    estimated initial state: OE biased by several percent with no interval covering, PEM
+    within 1.5 % and covering. Measured: OE 1.6-7.9 %, PEM 0.12-1.38 %."""
+    truth = Q.replace(Jl2=Q.Jl / 8, Ks2=Q.Ks * 4, Bl2=2e-5, c2=0.6, gs=0.8)
+    gains = np.asarray(control.lqr(truth, plant="flexlink:2"))
+    logs = []
+    for seed in (5, 6):
+        levels = np.random.default_rng([seed, 1]).uniform(-20.0, 20.0, 60)
+        logs.append(control.closed_loop_log(truth, gains, np.radians(np.repeat(levels, 50)),
+                                            torque_noise=TORQUE, quantize=4096, seed=seed,
+                                            plant="flexlink:2"))
+    start = truth.replace(Ks=0.8 * truth.Ks, Jl=1.2 * truth.Jl, Km=1.1 * truth.Km,
+                          Kt=0.9 * truth.Kt)
+    fits = {c: sysid.fit(logs, start, free=FREE, plant="flexlink:2", criterion=c)
+            for c in ("oe", "pem")}
+
+    def errors(result):
+        return [abs(float(getattr(result.params, n)) / float(getattr(truth, n)) - 1) * 100
+                for n in FREE]
+
+    def covered(result):
+        return sum(result.ci95[n][0] <= float(getattr(truth, n)) <= result.ci95[n][1]
+                   for n in FREE)
+
+    assert max(errors(fits["oe"])) > 5.0 and covered(fits["oe"]) <= 1
+    pem = fits["pem"]
+    assert pem.converged and pem.verdict == "ok"
+    assert max(errors(pem)) < 1.5 and covered(pem) == 4
+    assert pem.predictor_gain.shape == (6, 2) and len(pem.x0) == 2
+    assert all(x0.shape == (6,) for x0 in pem.x0)
+    assert len(pem.prediction_fit_percent) == 2
