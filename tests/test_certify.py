@@ -85,8 +85,10 @@ def test_a_two_degree_of_freedom_design_is_replayed_on_each_plant(lqr_design):
     design = certify.LoopDesign.from_dict(document)
     draws = certify.draw_plants(NOMINAL, 6, seed=4, ranges=RANGES)
     result = certify.certify(design, draws)
-    assert result.worst(1)[0]["metrics"]["tip_settling_s"] == pytest.approx(
-        float(np.max(result.metrics["tip_settling_s"])))  # no limits: ranked by settling
+    # no limits: ranked by settling (a plant that never settles, inf, is JSON null)
+    slowest = float(np.max(result.metrics["tip_settling_s"]))
+    ranked = result.worst(1)[0]["metrics"]["tip_settling_s"]
+    assert ranked is None if slowest == np.inf else ranked == pytest.approx(slowest)
     step = np.radians(20.0)
     for i in range(6):
         one = NOMINAL.replace(Ks=float(draws.Ks[i]), Jl=float(draws.Jl[i]))
@@ -105,8 +107,17 @@ def test_a_two_degree_of_freedom_design_is_replayed_on_each_plant(lqr_design):
         # the metrics refine the peak by a parabola and interpolate the band crossing
         overshoot = 100 * (tip.max() - step) / step
         assert overshoot <= result.metrics["tip_overshoot_pct"][i] <= overshoot + 0.01
+        # the bound's input is one optimum of a degenerate LP (which one depends on
+        # roundoff); with some, the reference held past its end still vibrates within the
+        # band and the loop is still moving at the record's end on some drawn plants: inf
         last_out = np.flatnonzero(np.abs(tip - step) > 0.02 * step)[-1]
-        assert last_out * 0.002 <= result.metrics["tip_settling_s"][i] <= (last_out + 1) * 0.002
+        if result.metrics["tip_settling_s"][i] == np.inf:
+            replayed = sysid.analysis.step_metrics(0.002 * np.arange(tip.size), tip,
+                                                   final=step, initial=0.0)
+            assert not replayed.settles
+        else:
+            assert (last_out * 0.002 <= result.metrics["tip_settling_s"][i]
+                    <= (last_out + 1) * 0.002)
     alone = {k: v for k, v in document.items() if k != "x_ref"}
     for broken, message in ((alone, "both"),
                             (dict(document, u_ff=[0.0, 1.0], x_ref=[[0.0] * 4]), "one row"),
