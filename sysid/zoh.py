@@ -122,19 +122,24 @@ def _block_operators(ad: Array, bd: Array, length: int) -> tuple[Array, Array, A
 
 def _block_starts(markov: Array, ad_block: Array, u_blocks: Array, x0: Array) -> Array:
     """The states s_b (B, nb, n) at the start of each block, chained from ``x0`` (B, n)."""
-    size = ad_block.shape[-1]
     if markov.shape[0] == 1:
         ends = jnp.einsum("jr,bnj->bnr", markov[0, ::-1], u_blocks)
     else:
         ends = jnp.einsum("bjr,bnj->bnr", markov[:, ::-1], u_blocks)
     # ends[b, k]: the block's end state from a zero start, Σ_j Ad^{L-1-j} Bd u_{k,j}
-    a_block = jnp.moveaxis(ad_block, 0, -1)  # (n, n, P)
+    return _chain(jnp.moveaxis(ad_block, 0, -1), ends, x0)
 
-    def chain(start, end):  # start, end (n, B)
+
+def _chain(a_block: Array, ends: Array, x0: Array) -> Array:
+    """Block starts (B, nb, n): s_0 = ``x0`` (B, n), s_{k+1} = Ad^L s_k + ends[:, k], with
+    ``a_block`` Ad^L as (n, n, P) and ``ends`` (B, nb, n); the batch rides the minor axis."""
+    size = a_block.shape[0]
+
+    def step(start, end):  # start, end (n, B)
         return jnp.stack([sum(a_block[r, c] * start[c] for c in range(size))
                           for r in range(size)]) + end, start
 
-    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
+    _, starts = jax.lax.scan(step, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
     return jnp.transpose(starts, (2, 0, 1))
 
 
@@ -201,8 +206,7 @@ def zoh_response(ad: Array, b: Array, drives: Array, x0: Array,
     The multi-input form of :func:`zoh_states`: its operators (the powers Ad^i, i < L, and
     the Markov parameters Ad^i B) are built once, not once per input, so q inputs cost one
     (n + L·q) × (L·p) product. It runs the one-step predictor, whose inputs are u and each
-    measured channel, and the sensitivities of a prediction-error fit (B = I, one drive per
-    unknown)."""
+    measured channel (:func:`~sysid.prediction.linear_predictor`)."""
     size = ad.shape[-1]
     batch, samples, width = drives.shape
     length = block_length(samples)
@@ -213,13 +217,7 @@ def zoh_response(ad: Array, b: Array, drives: Array, x0: Array,
     powers, ad_block = powers[0], ad_block[0]  # (L, n, n), (n, n)
     markov = jnp.einsum("irc,cq->irq", powers, b)  # (L, n, q): Ad^i B
     ends = jnp.einsum("jrq,bkjq->bkr", markov[::-1], blocks)  # a block's end from rest
-
-    def chain(start, end):  # start, end (n, B)
-        return jnp.stack([sum(ad_block[r, c] * start[c] for c in range(size))
-                          for r in range(size)]) + end, start
-
-    _, starts = jax.lax.scan(chain, x0.T, jnp.transpose(ends, (1, 2, 0)))  # (nb, n, B)
-    starts = jnp.transpose(starts, (2, 0, 1))  # (B, nb, n)
+    starts = _chain(ad_block[..., None], ends, x0)  # (B, nb, n)
     rows = jnp.eye(size, dtype=ad.dtype) if output_matrix is None else output_matrix
     outputs = rows.shape[0]
     c_powers = jnp.einsum("on,inc->cio", rows, powers)  # (n, L, p): C Ad^i
