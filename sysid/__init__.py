@@ -103,6 +103,7 @@ from .simulate import shard_batch as shard_batch
 from .simulate import simulate as simulate
 from .simulate import simulate_reduce as simulate_reduce
 from .simulate import synthesize as synthesize
+from .structure import ModelStructure as ModelStructure
 from .zoh import discretize as discretize
 
 __version__ = "0.1.0"

@@ -26,6 +26,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -34,6 +35,9 @@ from jax.typing import ArrayLike
 
 from ._checks import concrete_reals, first_bad, parse_json
 from .errors import ParamsError as ParamsError
+
+if TYPE_CHECKING:
+    from .structure import ModelStructure
 
 LAWS = ("positive", "nonnegative", "efficiency", "real", "count")
 """The physical laws a field may obey: > 0; >= 0; in (0, 1]; any finite real; an integer
@@ -439,16 +443,21 @@ def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Para
 
 
 def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
-                _chain: tuple[str, ...] = ()) -> tuple[Params, str | None]:
-    """:func:`load_params`, and the plant spec the file records (its ``"plant"`` entry;
-    None for a named set or a file without one).
+                _chain: tuple[str, ...] = ()) -> tuple[Params, ModelStructure]:
+    """:func:`load_params`, and the :class:`~sysid.structure.ModelStructure` the file records
+    (its ``"structure"`` entry, written by ``sysid fit`` and ``sysid select``, and its
+    ``"plant"``); its ``recorded`` names the fields the file stated, the others keep the
+    defaults (``flexjoint``, ``zoh``): all of them for a named set or a hand-written file.
 
     A file may name a ``"base"``: a named set, or another parameter file (relative to this
     one's folder), whose values it starts from; its own keys override them, and it inherits
-    the base's plant unless it names one (``{"base": "quanser2010", "Ks": 1.1}``)."""
+    the base's structure (and plant) unless it names one (``{"base": "quanser2010", "Ks":
+    1.1}``)."""
+    from .structure import ModelStructure
+
     key = os.fspath(name_or_path)
     if key in NAMED_SETS:
-        return NAMED_SETS[key], None
+        return NAMED_SETS[key], ModelStructure(delay=NAMED_SETS[key].delay)
     path = Path(key)
     if not path.suffix and not path.exists():
         raise ParamsError(f"unknown parameter set {key!r} (named sets: "
@@ -476,6 +485,9 @@ def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
     if plant is not None and not isinstance(plant, str):
         raise ParamsError(f"{key}: \"plant\" must be a plant spec string such as "
                           f"\"flexlink:2\", got {plant!r}", argument="plant")
+    structure = None
+    if "structure" in values:
+        structure = ModelStructure.from_dict(values.pop("structure"), source=key)
     if "base" in values:
         base_key = values.pop("base")
         if not isinstance(base_key, str) or not base_key:
@@ -489,25 +501,63 @@ def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
             raise ParamsError(f"{key}: \"base\" {base_key!r} leads back to {key} (a cycle)",
                               argument="base")
         try:
-            base, base_plant = read_params(base_key, ranges=False, _chain=chain)
+            base, base_structure = read_params(base_key, ranges=False, _chain=chain)
         except ParamsError as err:
             raise ParamsError(f"{key}: base: {err}", argument="base") from None
         values = {**{k: v for k, v in base.to_dict().items() if v is not None}, **values}
-        plant = base_plant if plant is None else plant
-    return from_dict(values, source=key, ranges=ranges), plant
+        if structure is None:  # inherited; its delay becomes this file's
+            structure = base_structure.replace(recorded=base_structure.recorded - {"delay"})
+            if plant is not None:
+                structure = structure.replace(plant=plant,
+                                              recorded=structure.recorded | {"plant"})
+    params = from_dict(values, source=key, ranges=ranges)
+    return params, _structure_of(key, params, structure, plant)
+
+
+def _structure_of(key: str, params: Params, structure: ModelStructure | None,
+                  plant: str | None) -> ModelStructure:
+    """The structure of file ``key``: its own (checked against its ``"plant"`` and its
+    ``delay``), else its plant's with the defaults."""
+    from .structure import ModelStructure
+
+    if structure is None:
+        return ModelStructure(delay=params.delay,
+                              **({} if plant is None else {"plant": plant}),
+                              recorded=frozenset() if plant is None else frozenset({"plant"}))
+    if plant is not None and "plant" in structure.recorded and plant != structure.plant:
+        raise ParamsError(f"{key}: \"plant\" {plant!r} differs from the \"structure\"'s "
+                          f"plant {structure.plant!r}", argument="plant")
+    if plant is not None and "plant" not in structure.recorded:
+        structure = structure.replace(plant=plant, recorded=structure.recorded | {"plant"})
+    if "delay" in structure.recorded and structure.delay != params.delay:
+        raise ParamsError(f"{key}: the \"structure\"'s delay {structure.delay} differs from "
+                          f"the parameter 'delay' {params.delay}", argument="delay")
+    return structure.replace(delay=params.delay)
 
 
 def save_params(params: Params, path: str | os.PathLike, *, overwrite: bool = False,
-                plant: str | None = None) -> None:
+                plant: str | None = None, structure: ModelStructure | None = None) -> None:
     """Write an unbatched set as a flat JSON object of SI floats, atomically, with the spec
-    of its ``plant`` as a ``"plant"`` entry when given.
+    of its ``plant`` as a ``"plant"`` entry when given, and a fit's ``structure`` (a
+    :class:`~sysid.structure.ModelStructure`, its plant then the ``"plant"``) as a
+    ``"structure"`` entry, which :func:`read_params` returns.
 
     Any set that obeys the physical laws is written, also one outside
     :data:`PARAM_RANGES` (a suspect fit); reading it back then needs
     ``load_params(path, ranges=False)``.
     """
     values = validate(params.to_dict(), source="params", ranges=False)
+    if structure is not None:
+        if plant is not None and plant != structure.plant:
+            raise ParamsError(f"plant {plant!r} differs from the structure's plant "
+                              f"{structure.plant!r}", argument="plant")
+        if structure.delay != params.delay:
+            raise ParamsError(f"the structure's delay {structure.delay} differs from the "
+                              f"parameter 'delay' {params.delay}", argument="delay")
+        plant = structure.plant
     document = {**values} if plant is None else {"plant": plant, **values}
+    if structure is not None:
+        document = {"plant": plant, "structure": structure.to_dict(), **values}
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")

@@ -11,6 +11,7 @@ import signal
 import sys
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,9 +20,16 @@ import sysid
 from .. import data, limits, outputs, signals
 from .._checks import parse_json
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
+from ..model import COULOMB_SMOOTHING
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
+from ..structure import ModelStructure
 from ..tables import read_table
+
+SUSPECT_STATUS = 3
+"""Exit status of a run that finished but whose result fails its checks: a suspect or
+unconverged fit, a design that misses a constraint, a certificate whose plants miss the
+specification (the output is written, with a ``"verdict"`` and its ``"reasons"``)."""
 
 
 class CommandError(SysidError):
@@ -237,6 +245,17 @@ def add_output_options(command: argparse.ArgumentParser, *, folder: bool = False
                          "batch x states; default %(default).0e, about 0.8 GB of float64)")
 
 
+def add_method_argument(command: argparse.ArgumentParser, what: str) -> None:
+    """``--method`` (``what`` says what each method does here), by default the method the
+    ``--params`` file was fitted with (:func:`read_model`)."""
+    from ..structure import METHODS
+
+    command.add_argument("--method", choices=METHODS, default=None,
+                         help=f"{what}; default: the method the --params file was fitted "
+                         "with (its \"structure\", written by sysid fit/select), else zoh; "
+                         "a --method that differs is used, with a warning")
+
+
 NUMERIC_OPTIONS = ("--x0", "--noise", "--saturate", "--delay", "--seed", "--duration", "--dt",
                    "--step", "--band", "--step-deg", "--vmax", "--max-alpha-deg",
                    "--max-overshoot-pct", "--horizon", "--wn", "--zeta", "--max-duration",
@@ -440,15 +459,53 @@ def add_plant_argument(command: argparse.ArgumentParser) -> None:
                          "a params.json written by sysid fit records, else flexjoint")
 
 
+class Model(NamedTuple):
+    """What a command reads from ``--params`` (:func:`read_model`): the set with its
+    ``--set`` overrides, a ``label``, the ``plant``, the ``structure`` the file records (the
+    defaults for a named set or a hand-written file) and the ``method`` the command uses."""
+
+    params: sysid.Params
+    label: str
+    plant: sysid.Plant
+    structure: ModelStructure
+    method: str
+
+    def used(self) -> ModelStructure:
+        """The structure this command's results come from (the file's, with the method and
+        plant used), for the result JSON."""
+        return self.structure.replace(method=self.method, plant=self.plant.spec)
+
+    def require_smoothing(self, command: str, flag: str = "--params") -> None:
+        """Refuse a nonlinear structure whose Coulomb smoothing ε differs from the one
+        ``command`` simulates with (:data:`sysid.COULOMB_SMOOTHING`)."""
+        eps = self.structure.coulomb_smoothing
+        if self.method == "ode" and eps != COULOMB_SMOOTHING:
+            raise CommandError(f"{flag} {self.label}: its Coulomb smoothing {eps:g} rad/s "
+                               f"differs from the {COULOMB_SMOOTHING:g} rad/s sysid {command} "
+                               "simulates the nonlinear model with")
+
+
 def parameters(source: str, overrides: list[str], *, flag: str = "--params",
                plant: str | None = None) -> tuple[sysid.Params, str, sysid.plants.Plant]:
     """The ``--params`` (or ``--init``) set with the ``--set`` overrides, a label, and the
     plant: ``plant`` (the ``--plant`` value) or the one the file records, else flexjoint;
-    the set must give every parameter the plant reads."""
+    the set must give every parameter the plant reads (:func:`read_model` also gives the
+    structure)."""
+    model = read_model(source, overrides, flag=flag, plant=plant)
+    return model.params, model.label, model.plant
+
+
+def read_model(source: str, overrides: list[str], *, flag: str = "--params",
+               plant: str | None = None, method: str | None = None,
+               default_method: str = "zoh") -> Model:
+    """:func:`parameters` and the structure: the method is ``method`` (the ``--method``
+    value), else the one the file was fitted with, else ``default_method``. A ``method``
+    that contradicts the file's is used, with one warning line on stderr naming both."""
     try:
-        base, recorded = read_params(source)
+        base, structure = read_params(source)
     except ParamsError as err:
         raise CommandError(f"{flag}: {err}") from None
+    recorded = structure.plant if "plant" in structure.recorded else None
     try:
         chosen = get_plant(plant if plant is not None else recorded)
     except ArgumentError as err:
@@ -481,7 +538,21 @@ def parameters(source: str, overrides: list[str], *, flag: str = "--params",
         chosen.check_params(params, source=f"{flag} {source}")
     except ParamsError as err:
         raise CommandError(str(err)) from None
-    return params, label, chosen
+    fitted = "method" in structure.recorded
+    used = method if method is not None else structure.method if fitted else default_method
+    if method is not None and fitted and method != structure.method:
+        print(f"warning: --method {method}: {source} was fitted with "
+              f"{structure.describe(params)}; using {method} as asked", file=sys.stderr,
+              flush=True)
+    return Model(params, label, chosen, structure.replace(delay=params.delay), used)
+
+
+def structure_note(model: Model, what: str) -> None:
+    """For a command that works on the linear model alone (``what`` says what): one line on
+    stderr where the file was fitted with the nonlinear model, naming what is left out."""
+    if model.structure.method == "ode" and "method" in model.structure.recorded:
+        print(f"note: {model.label} was fitted with {model.structure.describe(model.params)}; "
+              f"{what}", file=sys.stderr, flush=True)
 
 
 def voltage(spec: str, n: int, dt: float, *, args: argparse.Namespace) -> np.ndarray:

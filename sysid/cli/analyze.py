@@ -12,9 +12,9 @@ import numpy as np
 import sysid
 
 from .. import outputs
-from ..simulate import METHODS
 from ._common import (
     CommandError,
+    add_method_argument,
     add_output_options,
     add_params_arguments,
     add_plant_argument,
@@ -24,9 +24,9 @@ from ._common import (
     finite_or_none,
     json_writer,
     max_samples,
-    parameters,
     plan_file,
     plan_folder,
+    read_model,
     record_length,
 )
 
@@ -52,8 +52,8 @@ def register(commands) -> None:
                      "non-zero pole, 1 to 20 s)")
     ana.add_argument("--dt", type=float, default=0.002, metavar="S",
                      help="sample time of the step simulation (default %(default)g s)")
-    ana.add_argument("--method", choices=METHODS, default="zoh",
-                     help="step on the linear model (zoh, default) or the nonlinear one (ode)")
+    add_method_argument(ana, "the step on the linear model (zoh) or the nonlinear one (ode: "
+                        "gravity, hub Coulomb friction Tc)")
     ana.add_argument("--settle-band", type=float, default=0.02, metavar="FRACTION",
                      help="settling band as a fraction of the step (default %(default)g)")
     ana.add_argument("--no-gravity", action="store_true",
@@ -69,7 +69,9 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from .. import analysis
 
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant, method=args.method)
+    model.require_smoothing("analyze")
+    params, label, plant, method = model.params, model.label, model.plant, model.method
     if not (math.isfinite(args.step) and args.step != 0):
         raise CommandError(f"--step must be a non-zero, finite number of volts, got {args.step:g}")
     if not 0 < args.settle_band < 1:
@@ -92,14 +94,15 @@ def run(args: argparse.Namespace) -> int:
     res = analysis.resonances(params, gravity=gravity, plant=plant)
     try:
         step = analysis.step_response(params, volts=args.step, duration=duration, dt=args.dt,
-                                      method=args.method, settle_band=args.settle_band,
+                                      method=method, settle_band=args.settle_band,
                                       max_samples=max_samples(args), plant=plant)
     except sysid.SimulationError as err:
         raise CommandError(f"step simulation failed: {err}", status=1) from None
 
     _print_analysis(label, gravity, modal, pairs, held, speed_gain, critical, res, step)
     document = {
-        "params": label, "plant": plant.spec, "gravity": gravity,
+        "params": label, "plant": plant.spec, "structure": model.used().to_dict(),
+        "gravity": gravity,
         "poles": [[float(p.real), float(p.imag)] for p in modal.poles],
         "frequencies_hz": {"free_free": float(modal.free_free_hz),
                            "hub_fixed": float(modal.hub_fixed_hz),
@@ -113,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                               "antiresonance_hz": r.antiresonance_hz.tolist()}
                        for name, r in res.items()},
         "step": {name: m.to_dict() for name, m in step.metrics.items()},
-        "step_volts": args.step, "step_method": args.method, "step_duration": duration,
+        "step_volts": args.step, "step_method": method, "step_duration": duration,
         "dt": args.dt, "settle_band": args.settle_band, "sysid_version": sysid.__version__,
     }
     writers = {} if json_path is None else {json_path: json_writer(document)}
@@ -131,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                 modal.poles, analysis.zeros(params, gravity=gravity, plant=plant), path,
                 title=f"{label}: poles and zeros ({linearisation})"),
             "step.png": lambda path: plot_step(
-                step, path, title=f"{label}: {args.step:g} V step ({args.method})"),
+                step, path, title=f"{label}: {args.step:g} V step ({method})"),
         }
         if isinstance(plots, outputs.FolderTarget):
             commit_files(targets, writers)

@@ -23,7 +23,8 @@ from ._common import (
     json_and_plot_paths,
     json_writer,
     max_samples,
-    parameters,
+    read_model,
+    structure_note,
 )
 
 
@@ -98,7 +99,8 @@ def grid(params, spreads: dict | None, flag_text: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant)
+    params, label, plant = model.params, model.label, model.plant
     step, spreads = check_move(args)
     check_positive(args.band_pct, "--band-pct", "percent")
     if args.band_pct >= 100:
@@ -114,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
                what=f"a time bound over {plants} plant(s) at {args.dt:g} s",
                unit="LP matrix entries")
     targets, json_path, _ = json_and_plot_paths(args, "bound")
+    structure_note(model, "the bound is on the linear plant, which leaves out the hub Coulomb "
+                   "friction")
     samples = grid(params, spreads, args.robust)
     where = (f"one input for the {3 ** len(spreads)} plants of {args.robust}" if spreads
              else "the nominal model")
@@ -138,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(err), status=1) from None
     print(describe(result))
     document = dict(result.to_dict(), params=label, robust=spreads,
+                    structure=model.structure.replace(method="zoh").to_dict(),
                     sysid_version=sysid.__version__)
     writers = {} if json_path is None else {json_path: json_writer(document)}
     commit_files(targets, writers)

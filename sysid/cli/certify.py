@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 import jax
 import numpy as np
@@ -12,7 +13,9 @@ import numpy as np
 import sysid
 
 from .. import certify as cert
+from ..structure import METHODS, ModelStructure
 from ._common import (
+    SUSPECT_STATUS,
     CommandError,
     add_output_options,
     add_params_arguments,
@@ -22,8 +25,8 @@ from ._common import (
     json_and_plot_paths,
     json_writer,
     max_samples,
-    parameters,
     read_json_object,
+    read_model,
 )
 
 LIMIT_FLAGS = {"max_settling": "tip_settling_s", "max_overshoot_pct": "tip_overshoot_pct",
@@ -41,13 +44,21 @@ def register(commands) -> None:
         "the worst case, quantiles, the fraction meeting the --max-* specification and "
         "the worst plants. The plants are shared over all devices; with --coordinator, "
         "--num-processes and --process-id (or --cluster, for an environment JAX detects, "
-        "e.g. SLURM) over processes and hosts too, process 0 reporting.")
+        "e.g. SLURM) over processes and hosts too, process 0 reporting. The closed loop is "
+        "simulated by the method the --params (or --fit) file was fitted with, else the "
+        "design's. Exit status 3 when some plant misses the specification (the JSON's "
+        "\"verdict\" \"missed\" and \"reasons\" name each limit and by how much).")
     cmd.set_defaults(handler=run, prog=cmd.prog)
     design = cmd.add_mutually_exclusive_group(required=True)
     design.add_argument("--tune", metavar="FILE.json", help="a sysid tune --json design")
     design.add_argument("--shaper", metavar="FILE.json", help="a sysid shape --json shaper")
     add_params_arguments(cmd, required=False, what="the nominal parameters (not with --fit)")
     add_plant_argument(cmd)
+    cmd.add_argument("--method", choices=METHODS, default=None,
+                     help="--tune: simulate the loop on the linear model (zoh) or the "
+                     "nonlinear one (ode: gravity, hub Coulomb friction Tc); default: the "
+                     "method the --params or --fit file was fitted with, else the design's; "
+                     "a --method that differs from the fit's is used, with a warning")
     draws = cmd.add_mutually_exclusive_group(required=True)
     draws.add_argument("--vary", metavar="NAME=LOW:HIGH[,…]",
                        help="draw each named parameter between LOW and HIGH times its "
@@ -101,6 +112,12 @@ def _vary(text: str, nominal: sysid.Params) -> dict[str, tuple[float, float]]:
 
 def _from_fit(path: str, nominal: sysid.Params | None):
     document = read_json_object(path, "--fit")
+    structure = None
+    if "structure" in document:
+        try:
+            structure = ModelStructure.from_dict(document["structure"], source=f"--fit {path}")
+        except sysid.ParamsError as err:
+            raise CommandError(str(err)) from None
     try:
         entries = document["params"]
         free = [name for name, e in entries.items() if e.get("free") and e.get("std")]
@@ -119,9 +136,48 @@ def _from_fit(path: str, nominal: sysid.Params | None):
     covariance = correlation[np.ix_(index, index)] * np.outer(spread, spread)
     base = nominal if nominal is not None else sysid.load_params("quanser2010")
     try:
-        return base.replace(**values), free, covariance
+        return base.replace(**values), free, covariance, structure
     except sysid.SysidError as err:
         raise CommandError(f"--fit {path}: {err}") from None
+
+
+def _loop_method(args, design, fitted: ModelStructure | None, source: str | None, *,
+                 warned: bool) -> str:
+    """The method the loops are simulated by: ``--method``, else the one the fit
+    (``fitted``, from ``source``) used, else the design's; one warning line where the
+    choice contradicts the fit (unless ``warned`` already) or the design."""
+    recorded = fitted is not None and "method" in fitted.recorded
+    if args.method is not None:
+        if recorded and args.method != fitted.method and not warned:
+            print(f"warning: --method {args.method}: {source} was fitted with "
+                  f"{fitted.describe()}; using {args.method} as asked", file=sys.stderr)
+        return args.method
+    if not recorded:
+        return design.method
+    if fitted.method != design.method:
+        print(f"warning: --tune {args.tune} was designed with method {design.method}; the "
+              f"plants are certified with method {fitted.method}, the one {source} was fitted "
+              f"with (give --method {design.method} for the design's)", file=sys.stderr)
+    return fitted.method
+
+
+def _verdict(result) -> tuple[str, list[str]]:
+    """"met" (every plant meets every limit), "missed" with one reason per limit missed
+    (how many plants, the worst value), or "no specification" without limits."""
+    if not result.limits:
+        return "no specification", []
+    reasons = []
+    for name, limit in result.limits.items():
+        values = np.asarray(result.metrics[name], dtype=float)
+        over = ~(values <= limit)
+        if over.any():
+            finite = values[np.isfinite(values)]
+            worst = ("never settles" if name == "tip_settling_s" and np.any(np.isposinf(values))
+                     else "not finite" if finite.size < values.size else f"{finite.max():.4g}")
+            flag = next(f for f, m in LIMIT_FLAGS.items() if m == name).replace("_", "-")
+            reasons.append(f"{name}: {int(over.sum())} of {values.size} plants above --{flag} "
+                           f"{limit:g} (worst {worst})")
+    return ("missed" if reasons else "met"), reasons
 
 
 def _join_processes(args) -> None:
@@ -162,9 +218,13 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"the limit on {metric} must be finite, got {value:g}")
     if args.fit is None and args.params is None:
         raise CommandError("--params is needed with --vary (--fit brings its own estimate)")
-    nominal, plant = None, None
+    if args.method is not None and args.shaper:
+        raise CommandError("--method applies to --tune (a shaper is certified on the linear "
+                           "arm mode)")
+    nominal, plant, model = None, None, None
     if args.params is not None:
-        nominal, _, plant = parameters(args.params, args.set, plant=args.plant)
+        model = read_model(args.params, args.set, plant=args.plant, method=args.method)
+        nominal, plant = model.params, model.plant
     if args.tune:
         try:
             design = cert.LoopDesign.from_dict(read_json_object(args.tune, "--tune"),
@@ -185,18 +245,33 @@ def run(args: argparse.Namespace) -> int:
     _join_processes(args)  # before anything starts JAX's backend, after the checks
     reporting = jax.process_index() == 0  # only process 0 plans and writes the output
     targets, json_path, _ = json_and_plot_paths(args, "certify") if reporting else (None,) * 3
+    fitted, source = (None, None) if model is None else (model.structure, "--params")
     if args.fit is not None:
-        center, free, covariance = _from_fit(args.fit, nominal)
+        center, free, covariance, from_fit = _from_fit(args.fit, nominal)
+        if from_fit is not None:
+            fitted, source = from_fit, f"--fit {args.fit}"
         samples = cert.draw_plants(center, args.n, seed=args.seed, free=free,
                                    covariance=covariance)
     else:
         samples = cert.draw_plants(nominal, args.n, seed=args.seed,
                                    ranges=_vary(args.vary, nominal))
+    used = None
+    if isinstance(design, cert.LoopDesign):
+        where = f"{source} {args.params}" if source == "--params" else source
+        design = design._replace(method=_loop_method(args, design, fitted, where,
+                                                     warned=source == "--params"))
+        used = (fitted or ModelStructure()).replace(
+            method=design.method, plant=plant.spec if plant is not None else design.plant)
+        if used.method == "ode" and used.coulomb_smoothing != sysid.COULOMB_SMOOTHING:
+            raise CommandError(f"{where}: its Coulomb smoothing {used.coulomb_smoothing:g} "
+                               "rad/s differs from the one sysid certify simulates with")
     result = cert.certify(design, samples, limits=limits, plant=plant,
                           max_samples=max_samples(args))
     if not reporting:
         return 0
-    document = result.to_dict(worst=args.worst)
+    verdict, reasons = _verdict(result)
+    document = {**result.to_dict(worst=args.worst), "verdict": verdict, "reasons": reasons,
+                "structure": None if used is None else used.to_dict()}
     print(f"certified {result.kind} on {result.n} plants ({result.devices} device(s), "
           f"{result.processes} process(es)); varied: {', '.join(sorted(result.params))}")
     for name, row in document["metrics"].items():
@@ -209,6 +284,9 @@ def run(args: argparse.Namespace) -> int:
     commit_files(targets, {} if json_path is None else {json_path: json_writer(document)})
     if json_path is not None:
         print(f"wrote {args.json}")
+    if verdict == "missed":
+        print(f"verdict: MISSED ({'; '.join(reasons)}); exit status {SUSPECT_STATUS}")
+        return SUSPECT_STATUS
     return 0
 
 

@@ -14,20 +14,20 @@ import numpy as np
 import sysid
 
 from ..prediction import check_horizon, check_predictor_gain
-from ..simulate import METHODS
 from ._common import (
     CommandError,
     add_data_argument,
     add_log_arguments,
+    add_method_argument,
     add_output_options,
     add_params_arguments,
     add_plant_argument,
     commit_folder,
     fit_cells,
-    parameters,
     plan_folder,
     read_json_object,
     read_logs,
+    read_model,
     warn_reversed_deflections,
 )
 
@@ -46,8 +46,8 @@ def register(commands) -> None:
     add_data_argument(cmp_, what="the logs to score")
     add_params_arguments(cmp_)
     add_plant_argument(cmp_)
-    cmp_.add_argument("--method", choices=METHODS, default="zoh",
-                      help="zoh (default): linear model; ode: nonlinear model")
+    add_method_argument(cmp_, "zoh: linear model; ode: nonlinear model (gravity, hub "
+                        "Coulomb friction Tc)")
     cmp_.add_argument("--from-rest", action="store_true",
                       help="start each log from rest at its first samples instead of an "
                       "estimated initial state")
@@ -90,7 +90,8 @@ def _predictor_gain(path: str, plant) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant, method=args.method)
+    params, label, plant, method = model.params, model.label, model.plant, model.method
     horizon = _horizon(args.horizon)
     if args.predictor is not None and horizon == math.inf:
         raise CommandError("--predictor makes K-step predictions: give --horizon K too")
@@ -104,16 +105,17 @@ def run(args: argparse.Namespace) -> int:
     target = plan_folder(args.out, "--out", force=args.force, command="compare", inputs=inputs)
     warn_reversed_deflections(records, args.data, params)
     try:
-        comparison = sysid.compare(records, params, method=args.method, plant=plant,
+        comparison = sysid.compare(records, params, method=method, plant=plant,
                                    estimate_x0=not args.from_rest, horizon=horizon,
-                                   predictor_gain=gain)
+                                   predictor_gain=gain,
+                                   coulomb_smoothing=model.structure.coulomb_smoothing)
     except (ValueError, sysid.ArgumentError) as err:
         raise CommandError(str(err)) from None
     except sysid.FitError as err:
         raise CommandError(f"the initial state could not be estimated: {err}",
                            status=1) from None
     start = "from rest" if args.from_rest else "from an estimated initial state"
-    print(f"{label} ({plant.spec}, {args.method}), open loop {start}:")
+    print(f"{label} ({plant.spec}, {method}), open loop {start}:")
     predicting = horizon != math.inf
     ahead = f"{int(horizon)}-step prediction" if predicting else ""
     if predicting and gain is None:
@@ -134,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if predicting:
         print(f"  mean, {ahead}: FIT {fit_cells(mean_of(comparison.prediction_fit_percent))}")
     document = {
-        "params": label, "plant": plant.spec, "method": args.method,
+        "params": label, "plant": plant.spec, "method": method,
+        "structure": model.used().to_dict(),
         "initial_state": "rest" if args.from_rest else "estimated",
         "fit_percent": mean,
         "logs": [{**record.provenance(), "fit_percent": scores,

@@ -17,6 +17,7 @@ from .. import data, fit_checks
 from ..covariance import CI_METHODS
 from ..simulate import METHODS
 from ._common import (
+    SUSPECT_STATUS,
     CommandError,
     add_data_argument,
     add_log_arguments,
@@ -32,9 +33,6 @@ from ._common import (
     read_logs,
     warn_reversed_deflections,
 )
-
-SUSPECT_STATUS = 3
-"""Exit status of a fit that finished with a suspect result (see :attr:`FitResult.verdict`)."""
 
 
 def register(commands) -> None:
@@ -153,11 +151,29 @@ def run(args: argparse.Namespace) -> int:
     _write_fit(target, result, records, checks, comparison, validation, args, title=label,
                plant=plant)
     print(f"wrote {args.out}/result.json, params.json and fit.png")
-    if result.verdict != "ok":
-        print(f"verdict: SUSPECT ({'; '.join(result.suspect_reasons)}); exit status "
-              f"{SUSPECT_STATUS}")
+    reasons = _suspect_reasons(result)
+    if reasons:
+        print(f"verdict: SUSPECT ({'; '.join(reasons)}); exit status {SUSPECT_STATUS}")
         return SUSPECT_STATUS
     return 0
+
+
+def _suspect_reasons(result) -> list[str]:
+    """Why the fit is suspect: the result's own reasons and, where it stopped before
+    converging, that (exit status 3 either way)."""
+    reasons = list(result.suspect_reasons)
+    if not result.converged:
+        reasons.append(f"Levenberg-Marquardt did not converge in {result.iterations} "
+                       "iterations")
+    return reasons
+
+
+def structure_of(result, args) -> sysid.ModelStructure:
+    """The structure the fit chose (written into result.json and params.json)."""
+    return sysid.ModelStructure(
+        plant=result.plant, method=args.method, coulomb_smoothing=sysid.COULOMB_SMOOTHING,
+        delay=result.params.delay, criterion=result.criterion, free=tuple(result.free),
+        ties=tuple(sorted(_ties(args.tie).items())))
 
 
 def _show_progress(report: sysid.Progress) -> None:
@@ -271,8 +287,12 @@ def _write_fit(target, result, records, checks, comparison, validation, args, *,
     """Write the three files into a fresh folder beside ``--out``, then swap it in."""
     from ..plots import plot_fit
 
+    reasons = _suspect_reasons(result)
+    structure = structure_of(result, args)
     document = {
         **result.to_dict(),
+        "verdict": "suspect" if reasons else "ok", "suspect_reasons": reasons,
+        "structure": structure.to_dict(),
         "validation_fit_percent": validation,
         "validation_fit_percent_per_log": (None if comparison is None
                                            else list(comparison.fit_percent)),
@@ -286,7 +306,7 @@ def _write_fit(target, result, records, checks, comparison, validation, args, *,
 
     def fill(folder: Path) -> None:
         (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
-        sysid.save_params(result.params, folder / "params.json", plant=result.plant)
+        sysid.save_params(result.params, folder / "params.json", structure=structure)
         states = [*result.states, *([] if comparison is None else comparison.states)]
         predicted = [np.asarray(plant.outputs(result.params, x)) for x in states]
         plot_fit([*records, *checks], predicted, folder / "fit.png", title=f"fit from {title}",

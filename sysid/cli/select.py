@@ -144,15 +144,20 @@ def _show_progress(report: sysid.Progress) -> None:
 def _write(target, selection, records, checks, args, *, title: str) -> None:
     from ..plots import plot_candidates
 
-    document = {**selection.to_dict(), "data": list(args.data), "validate": list(args.validate),
+    best = selection.best
+    structure = sysid.ModelStructure(  # the chosen candidate's, written with its parameters
+        plant=sysid.get_plant(best.candidate.plant).spec, method=best.method,
+        coulomb_smoothing=sysid.COULOMB_SMOOTHING, delay=best.fit.params.delay,
+        criterion=best.fit.criterion, free=tuple(best.candidate.free))
+    document = {**selection.to_dict(), "structure": structure.to_dict(),
+                "data": list(args.data), "validate": list(args.validate),
                 "logs": [r.provenance() for r in records],
                 "validation_logs": [r.provenance() for r in checks],
                 "init": title, "sysid_version": sysid.__version__}
-    best = selection.best
 
     def fill(folder: Path) -> None:
         (folder / "select.json").write_text(json.dumps(document, indent=2) + "\n")
-        sysid.save_params(best.fit.params, folder / "params.json", plant=best.candidate.plant)
+        sysid.save_params(best.fit.params, folder / "params.json", structure=structure)
         shown = {}
         for rank, r in enumerate(selection.ranked[:3], start=1):
             plant = sysid.get_plant(r.candidate.plant)

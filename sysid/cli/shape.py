@@ -11,6 +11,7 @@ import numpy as np
 import sysid
 
 from ._common import (
+    SUSPECT_STATUS,
     CommandError,
     add_output_options,
     add_params_arguments,
@@ -19,7 +20,8 @@ from ._common import (
     commit_files,
     json_and_plot_paths,
     json_writer,
-    parameters,
+    read_model,
+    structure_note,
 )
 
 
@@ -33,7 +35,10 @@ def register(commands) -> None:
         "--vtol over +-BAND (si). With --params the modes are the oscillatory pole pairs of "
         "the plant's linear model about the hanging rest: the arm mode of flexjoint, the N "
         "link modes of --plant flexlink:N (zv ... umzv then convolve one shaper per mode; "
-        "robust and si take the worst case over every mode's band).",
+        "robust and si take the worst case over every mode's band). Exit status 3 when "
+        "the design misses its constraint (si: V above --vtol somewhere in the band) or its "
+        "minimax exchange did not close (robust, si); the JSON's \"verdict\" and "
+        "\"reasons\" say which and by how much.",
     )
     shp.set_defaults(handler=run, prog=shp.prog)
     shp.add_argument("--wn", type=float, metavar="RAD_S", help="natural frequency in rad/s")
@@ -65,7 +70,11 @@ def run(args: argparse.Namespace) -> int:
     if args.params is not None:
         if args.wn is not None or args.zeta is not None:
             raise CommandError("give either --wn and --zeta, or --params, not both")
-        params, label, plant = parameters(args.params, args.set, plant=args.plant)
+        model = read_model(args.params, args.set, plant=args.plant)
+        params, label, plant = model.params, model.label, model.plant
+        structure_note(model, "the shaper is designed for the linear model's modes, which "
+                       "the hub Coulomb friction does not move")
+        used = model.used().to_dict()
         try:
             wns, zetas = (np.asarray(v, dtype=float).ravel()
                           for v in shaping.oscillatory_modes(params, plant=plant))
@@ -88,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(zeta) and 0 <= zeta < 1):
             raise CommandError(f"--zeta must be a damping ratio 0 <= Z < 1, got {zeta:g}")
         wns, zetas = np.array([wn]), np.array([zeta])
-        source = "given"
+        source, used = "given", None
     wn, zeta = float(wns[0]), float(zetas[0])  # the slowest mode: the unit of Td
     if not (math.isfinite(args.band) and 0 < args.band < 1):
         raise CommandError(f"--band must be a fraction between 0 and 1, got {args.band:g}")
@@ -164,13 +173,16 @@ def run(args: argparse.Namespace) -> int:
     if design is not None:
         print(f"designed in {design.elapsed_s:.2f} s ({design.runs} runs, converged: "
               f"{design.converged})")
+    reasons = _misses(args, design, vmax_band)
     document = {"kind": args.kind, "wn": wn, "zeta": zeta, "amplitudes": amplitudes,
                 "times": times, "duration": duration, "vmax_band": vmax_band,
                 "band": [1 - args.band, 1 + args.band], "insensitivity": insens,
                 "vtol": args.vtol, "duration_td": duration / period, "mode_source": source,
                 "excitation": {"step_range": list(excites.step_range),
                                "high_frequency_v": excites.high_frequency_v},
-                "dt": args.dt, "modes": modes, "sysid_version": sysid.__version__}
+                "dt": args.dt, "modes": modes, "structure": used,
+                "verdict": _verdict(reasons), "reasons": reasons,
+                "sysid_version": sysid.__version__}
     if design is not None:
         document["design_seconds"] = design.elapsed_s
     writers = {} if json_path is None else {json_path: json_writer(document)}
@@ -184,6 +196,36 @@ def run(args: argparse.Namespace) -> int:
     written = [str(path) for path in writers]
     if written:
         print("wrote " + " and ".join(written))
+    if reasons:
+        print(f"verdict: {_verdict(reasons).upper()} ({'; '.join(reasons)}); exit status "
+              f"{SUSPECT_STATUS}")
+        return SUSPECT_STATUS
     return 0
+
+
+def _verdict(reasons: list[str]) -> str:
+    """"ok", "infeasible" (a constraint missed) or "not converged"."""
+    if not reasons:
+        return "ok"
+    return "not converged" if reasons[0].startswith("the minimax") else "infeasible"
+
+
+VTOL_SLACK = 1e-6
+"""Relative slack on --vtol when the si design's worst case is checked (the designer's own
+tolerance)."""
+
+
+def _misses(args: argparse.Namespace, design, vmax_band: float) -> list[str]:
+    """The constraints the design misses, and by how much (empty when none): si's V over
+    the band above --vtol; a robust or si exchange that did not close."""
+    reasons = []
+    if args.kind == "si" and vmax_band > args.vtol * (1 + VTOL_SLACK):
+        reasons.append(f"worst V over +-{100 * args.band:g} % of wn {100 * vmax_band:.4g} % > "
+                       f"--vtol {100 * args.vtol:g} %")
+    if design is not None and not design.converged:
+        reasons.append(f"the minimax exchange did not close (worst V "
+                       f"{100 * design.max_vibration:.4g} % at {design.worst_omega:.4g} "
+                       f"rad/s; {design.message})")
+    return reasons
 
 

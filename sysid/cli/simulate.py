@@ -17,13 +17,14 @@ from .. import data
 from ..simulate import METHODS, Trajectory
 from ._common import (
     CommandError,
+    add_method_argument,
     add_model_arguments,
     add_output_options,
     commit_files,
     file_targets,
     initial_state,
-    parameters,
     plan_file,
+    read_model,
     record_length,
     voltage,
 )
@@ -57,8 +58,8 @@ def register(commands) -> None:
     )
     sim.set_defaults(handler=run_simulate, prog=sim.prog)
     add_model_arguments(sim)
-    sim.add_argument("--method", choices=METHODS, default="zoh",
-                     help="zoh: exact ZOH of the linear model; ode: nonlinear model (diffrax)")
+    add_method_argument(sim, "zoh: exact ZOH of the linear model; ode: nonlinear model "
+                        "(diffrax)")
     sim.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV file")
     sim.add_argument("--plot", metavar="FILE.png", help="also write a PNG figure")
     add_output_options(sim)
@@ -73,9 +74,11 @@ def register(commands) -> None:
     )
     syn.set_defaults(handler=run_synth, prog=syn.prog)
     add_model_arguments(syn)
-    syn.add_argument("--method", choices=METHODS, default="ode",
-                     help="ode (default): the nonlinear model (diffrax), as a real rig behaves; "
-                     "zoh: exact ZOH of the linear model")
+    syn.add_argument("--method", choices=METHODS, default=None,
+                     help="ode: the nonlinear model (diffrax), as a real rig behaves; zoh: "
+                     "exact ZOH of the linear model; default: the method the --params file "
+                     "was fitted with (its \"structure\"), else ode; a --method that differs "
+                     "is used, with a warning")
     syn.add_argument("--noise", type=float, default=0.0, metavar="RAD",
                      help="standard deviation of the sensor noise on theta and alpha (default 0)")
     syn.add_argument("--quantize", type=int, metavar="COUNTS_PER_REV",
@@ -96,7 +99,8 @@ def _input_files(spec: str) -> list[str]:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant, method=args.method)
+    params, label, plant, method = model.params, model.label, model.plant, model.method
     n, dt = record_length(args.duration, args.dt, args=args, states=plant.n_states)
     x0 = initial_state(args.x0, plant)
     targets = file_targets("simulate")
@@ -106,9 +110,10 @@ def run_simulate(args: argparse.Namespace) -> int:
             if args.plot else None)
     u = voltage(args.input, n, dt, args=args)
 
-    trajectory = _run(params, u, dt=dt, x0=x0, method=args.method, plant=plant)
+    trajectory = _run(params, u, dt=dt, x0=x0, method=method, plant=plant,
+                      coulomb_smoothing=model.structure.coulomb_smoothing)
     table = csv_table(plant, trajectory)
-    title = f"{label}: {args.input}, {args.method}, dt = {dt * 1e3:g} ms"
+    title = f"{label}: {args.input}, {method}, dt = {dt * 1e3:g} ms"
     writers = {out: lambda tmp: data.write_csv(tmp, csv_columns(plant), table)}
     if plot is not None:
         def draw(tmp: Path) -> None:
@@ -122,12 +127,15 @@ def run_simulate(args: argparse.Namespace) -> int:
     if plot is not None:
         written += f" and a plot to {args.plot}"
     structure = "" if plant.spec == "flexjoint" else f"{plant.spec}, "
-    print(f"{written} ({label}, {structure}{args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
+    print(f"{written} ({label}, {structure}{method}, {n * dt:g} s at {dt * 1e3:g} ms)")
     return 0
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant, method=args.method,
+                       default_method="ode")
+    model.require_smoothing("synth")
+    params, label, plant, method = model.params, model.label, model.plant, model.method
     n, dt = record_length(args.duration, args.dt, args=args, states=plant.n_states)
     _check_sensor_options(args, n)
     x0 = initial_state(args.x0, plant)
@@ -144,7 +152,7 @@ def run_synth(args: argparse.Namespace) -> int:
     commanded = voltage(args.input, n, dt, args=args)
 
     try:
-        log = sysid.synthesize(params, commanded, dt=dt, x0=x0, method=args.method,
+        log = sysid.synthesize(params, commanded, dt=dt, x0=x0, method=method,
                               noise=args.noise, quantize=args.quantize,
                               saturate=args.saturate, seed=args.seed, plant=plant)
     except sysid.SimulationError as err:
@@ -160,7 +168,7 @@ def run_synth(args: argparse.Namespace) -> int:
         **({} if plant.spec == "flexjoint" else {"plant": plant.spec}),
         "source": "sysid synth", "sysid_version": sysid.__version__,
         "params_label": label, "input": args.input, "duration": args.duration, "dt": dt,
-        "method": args.method, "x0": [0.0] * plant.n_states if x0 is None else x0.tolist(),
+        "method": method, "x0": [0.0] * plant.n_states if x0 is None else x0.tolist(),
         "noise": args.noise, "quantize": args.quantize, "saturate": args.saturate,
         "delay": params.delay, "seed": args.seed,
     }
@@ -171,7 +179,7 @@ def run_synth(args: argparse.Namespace) -> int:
                                             encoding="utf-8"),
     })
     print(f"wrote {n} rows to {args.out} and its sidecar {sidecar.name} "
-          f"({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
+          f"({label}, {method}, {n * dt:g} s at {dt * 1e3:g} ms)")
     return 0
 
 
@@ -192,9 +200,10 @@ def _check_sensor_options(args: argparse.Namespace, n: int) -> None:
 
 
 def _run(params: sysid.Params, u: np.ndarray, *, dt: float, x0: np.ndarray | None,
-         method: str, plant: sysid.Plant) -> Trajectory:
+         method: str, plant: sysid.Plant, coulomb_smoothing: float) -> Trajectory:
     """The simulated record; a solver failure becomes a CommandError (status 1)."""
     try:
-        return sysid.simulate(params, u, dt=dt, x0=x0, method=method, plant=plant)
+        return sysid.simulate(params, u, dt=dt, x0=x0, method=method, plant=plant,
+                              coulomb_smoothing=coulomb_smoothing)
     except sysid.SimulationError as err:
         raise CommandError(f"simulation failed: {err}", status=1) from None

@@ -13,7 +13,9 @@ import sysid
 
 from .. import control
 from ._common import (
+    SUSPECT_STATUS,
     CommandError,
+    add_method_argument,
     add_output_options,
     add_params_arguments,
     add_plant_argument,
@@ -23,7 +25,7 @@ from ._common import (
     json_and_plot_paths,
     json_writer,
     max_samples,
-    parameters,
+    read_model,
 )
 from .bound import add_move_arguments, check_move, describe, grid
 
@@ -54,9 +56,8 @@ def register(commands) -> None:
                      "within S seconds (default %(default)g s; e.g. 0.05 for a quick draft)")
     tun.add_argument("--velocity", choices=control.VELOCITIES, default="exact",
                      help="rates fed back: exact, or the rig's 50 Hz dirty derivative")
-    tun.add_argument("--method", choices=control.METHODS, default="zoh",
-                     help="zoh (default): design on the exact ZOH of the linear model; ode: "
-                     "on the nonlinear model (gravity, hub Coulomb friction Tc; slower)")
+    add_method_argument(tun, "zoh: design on the exact ZOH of the linear model; ode: on "
+                        "the nonlinear model (gravity, hub Coulomb friction Tc; slower)")
     tun.add_argument("--integral", action="store_true",
                      help="add integral action on the hub error (gain Ki, anti-windup by "
                      "conditional integration), tuned with K: for hub friction (--method ode) "
@@ -78,7 +79,9 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     from .. import shaping
 
-    params, label, plant = parameters(args.params, args.set, plant=args.plant)
+    model = read_model(args.params, args.set, plant=args.plant, method=args.method)
+    model.require_smoothing("tune")
+    params, label, plant, method = model.params, model.label, model.plant, model.method
     step, spreads = check_move(args)
     check_positive(args.horizon, "--horizon", "seconds")
     check_positive(args.integral_zone_deg, "--integral-zone-deg", "degrees")
@@ -108,8 +111,12 @@ def run(args: argparse.Namespace) -> int:
                 "robust": shaping.zv}[args.shaper]
         shaper = make(wn, zeta)
 
-    def show(report: sysid.Progress) -> None:
-        print(f"  {report.message}", file=sys.stderr, flush=True)
+    shown = []
+
+    def show(report: sysid.Progress) -> None:  # once per change, not once per solve
+        if not shown or report.message != shown[-1]:
+            shown.append(report.message)
+            print(f"  {report.message}", file=sys.stderr, flush=True)
 
     where = f"over the {plants} samples of {args.robust}" if spreads else "on the nominal model"
     structure = "" if plant.spec == "flexjoint" else f" ({plant.spec})"
@@ -122,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
                               max_alpha_deg=args.max_alpha_deg,
                               max_overshoot_pct=args.max_overshoot_pct,
                               tolerance=args.tolerance, velocity=args.velocity,
-                              method=args.method, shaper=shaper,
+                              method=method, shaper=shaper,
                               co_design=args.shaper == "robust", integral=args.integral,
                               integral_zone=math.radians(args.integral_zone_deg),
                               feedforward=args.feedforward,
@@ -135,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
                                                           else args.shaper)
     _print_tuning(result, spreads is not None, base_label)
     bound = None if args.no_bound else _bound(result, params, samples, plant, args)
-    document = result.to_dict(params=label, robust=spreads, bound=bound)
+    document = {**result.to_dict(params=label, robust=spreads, bound=bound),
+                "structure": model.used().to_dict()}
     writers = {} if json_path is None else {json_path: json_writer(document)}
     if plot_path is not None:
         from ..plots import plot_closed_loop
@@ -149,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                 control.step_reference(step, args.horizon, args.dt, shaper=sh,
                                        max_samples=max_samples(args), plant=plant),
                 plant=plant, dt=args.dt, vmax=args.vmax, velocity=args.velocity,
-                method=args.method, integral_zone=result.integral_zone, **extra)
+                method=method, integral_zone=result.integral_zone, **extra)
             for name, gains, sh, extra in (("LQR", result.baseline_gains, shaper, {}),
                                            ("tuned", result.gains, result.shaper, pair))}
         writers[plot_path] = lambda tmp: plot_closed_loop(
@@ -158,6 +166,10 @@ def run(args: argparse.Namespace) -> int:
     written = [str(path) for path in writers]
     if written:
         print("wrote " + " and ".join(written))
+    if not result.feasible:
+        print(f"verdict: INFEASIBLE ({'; '.join(result.reasons())}); exit status "
+              f"{SUSPECT_STATUS}")
+        return SUSPECT_STATUS
     return 0
 
 
@@ -192,7 +204,7 @@ def _print_tuning(result, robust: bool, baseline: str) -> None:
 
     def row(name, gains, m):
         settle = (f"{float(m.tip_settling_s):.4f}" if math.isfinite(float(m.tip_settling_s))
-                  else "none")
+                  else "not reached")
         return (f"  {name:<16}{settle:>11}{float(m.tip_overshoot_pct):>12.2f}"
                 f"{float(m.max_alpha_deg):>12.3f}{float(m.max_voltage):>9.3f}   K = ["
                 + ", ".join(f"{v:.5g}" for v in gains[:size]) + "]"

@@ -100,6 +100,19 @@ class TuneResult(NamedTuple):
     feedforward: np.ndarray | None = None
     state_reference: np.ndarray | None = None
 
+    def reasons(self) -> list[str]:
+        """Why the design is infeasible (empty when ``feasible``): each constraint the
+        worst case over the samples (the nominal metrics without samples) misses, and by
+        how much."""
+        if self.feasible:
+            return []
+        measured = self.metrics if self.worst_case is None else self.worst_case
+        where = "" if self.worst_case is None else "worst case over the samples: "
+        found = shortfalls(measured, max_alpha_deg=self.max_alpha_deg,
+                           max_overshoot_pct=self.max_overshoot_pct)
+        return [where + text for text in found] or [
+            "no solve of the search met the constraints on the design set"]
+
     def to_dict(self, *, params: str | None = None, robust: dict | None = None,
                 bound=None) -> dict:
         """The design as JSON-ready data (what ``sysid tune --json`` writes): the gains and
@@ -142,6 +155,8 @@ class TuneResult(NamedTuple):
                              "metrics": metrics(self.baseline_metrics),
                              "worst_case": metrics(self.baseline_worst_case)},
             "feasible": bool(self.feasible),
+            "verdict": "feasible" if self.feasible else "infeasible",
+            "reasons": self.reasons(),
             "step_deg": round(math.degrees(self.step), 12), "velocity": self.velocity,
             "method": self.method,
             "robust": None if robust is None else dict(robust),
@@ -162,9 +177,30 @@ class TuneResult(NamedTuple):
 
 
 def _meets(m: LoopMetrics, *, max_alpha_deg, max_overshoot_pct) -> bool:
-    return (math.isfinite(float(m.tip_settling_s))
-            and float(m.tip_overshoot_pct) <= max_overshoot_pct
-            and float(m.max_alpha_deg) <= max_alpha_deg)
+    return not shortfalls(m, max_alpha_deg=max_alpha_deg, max_overshoot_pct=max_overshoot_pct)
+
+
+def _figure(value: float, unit: str) -> str:
+    """``0.43 deg``, or ``not finite`` (never a printed NaN)."""
+    return f"{value:.4g} {unit}" if math.isfinite(value) else "not finite"
+
+
+def shortfalls(m: LoopMetrics, *, max_alpha_deg: float, max_overshoot_pct: float
+               ) -> list[str]:
+    """Which constraint the unbatched metrics ``m`` miss and by how much, one phrase each
+    (empty when all are met): the tip never settling within the horizon, the tip overshoot
+    above ``max_overshoot_pct`` [%], the |α| peak above ``max_alpha_deg`` [deg]."""
+    out = []
+    if not math.isfinite(float(m.tip_settling_s)):
+        out.append("the tip does not settle within the horizon")
+    overshoot, alpha = float(m.tip_overshoot_pct), float(m.max_alpha_deg)
+    if not overshoot <= max_overshoot_pct:
+        out.append(f"tip overshoot {_figure(overshoot, '%')} > max_overshoot_pct "
+                   f"{max_overshoot_pct:g} %")
+    if not alpha <= max_alpha_deg:
+        out.append(f"|alpha| peak {_figure(alpha, 'deg')} > max_alpha_deg {max_alpha_deg:g} "
+                   "deg")
+    return out
 
 
 class _Problem(NamedTuple):
@@ -363,17 +399,25 @@ def _design_objective(problem: _Problem, fixed, co_design: bool, n_impulses: int
 
 
 def _report(progress: ProgressCallback | None, tally: _Tally, target: float, met: bool,
-            settling: float, loss: float) -> None:
-    """Send one :class:`~sysid.progress.Progress` of stage ``"target"`` (after a solve)."""
+            measured: LoopMetrics, constraints: dict, loss: float) -> None:
+    """Send one :class:`~sysid.progress.Progress` of stage ``"target"`` (after a solve).
+    Its message names the target, the measured settling time and each constraint missed
+    (no evaluation count: a repeated outcome repeats the message word for word)."""
     if progress is None:
         return
-    state = "met" if met else "missed"
+    settling = float(measured.tip_settling_s)
+    missed = shortfalls(measured, **constraints)
+    if met:
+        text = f"met (measured {settling:.4f} s)"
+    elif missed:
+        text = "missed: " + "; ".join(missed)
+    else:
+        text = f"missed: the tip settles in {settling:.4f} s"
     progress(Progress(
         task="tune", stage="target", iteration=len(tally.history), loss=float(loss),
-        detail={"target": float(target), "met": bool(met), "settling": float(settling),
-                "evaluations": tally.evaluations},
-        message=f"settling target {target:.4f} s {state} (measured {settling:.4f} s, "
-                f"{tally.evaluations} evaluations)"))
+        detail={"target": float(target), "met": bool(met), "settling": settling,
+                "evaluations": tally.evaluations, "missed": missed},
+        message=f"settling target {target:.4f} s {text}"))
 
 
 def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally: _Tally, *,
@@ -415,7 +459,7 @@ def _lower_the_target(problem: _Problem, z, base_shaper, co_design: bool, tally:
         usable = _meets(m, **problem.constraints)
         ok = usable and float(m.tip_settling_s) <= target + 1e-12
         tally.history.append((float(target), ok))
-        _report(progress, tally, target, ok, float(m.tip_settling_s), res.fun)
+        _report(progress, tally, target, ok, m, problem.constraints, res.fun)
         improved = usable and (best is None or m.tip_settling_s < best.tip_settling_s)
         if improved:
             best_z, best = candidate, m  # an improvement even when it missed the target
@@ -573,9 +617,11 @@ def tune(
     ``progress`` receives a :class:`~sysid.progress.Progress` after each solve (task
     ``"tune"``, stage ``"target"``, ``iteration`` the solve's number, ``loss`` the solve's
     final objective, ``detail`` {target [s], met, settling [s] (measured, NaN if it does
-    not settle), evaluations (so far)}). A horizon whose loop over the design set would
-    need more than ``max_samples`` state samples (time samples × plants × n) is refused
-    before any work (:class:`~sysid.WorkLimitError`, argument ``"horizon/dt"``).
+    not settle), evaluations (so far), missed (:func:`shortfalls`)}; its ``message`` names
+    the constraints missed and repeats word for word when the outcome does). A horizon
+    whose loop over the design set would need more than ``max_samples`` state samples
+    (time samples × plants × n) is refused before any work
+    (:class:`~sysid.WorkLimitError`, argument ``"horizon/dt"``).
     """
     start_time = time.perf_counter()
     plant = get_plant(plant)
