@@ -155,7 +155,7 @@ def test_two_processes_of_two_devices_give_the_one_process_answer(tmp_path, lqr_
         out = tmp_path / f"{devices}.json"
         done = subprocess.run(base + ["--json", str(out)], env=_environment(devices),
                               capture_output=True, text=True, timeout=600)
-        assert done.returncode == 0, done.stderr
+        assert done.returncode == 3, done.stderr  # some plants miss the 0.5 s settling
         answers[label] = json.loads(out.read_text())
     port = _free_port()
     out = tmp_path / "two.json"
@@ -166,12 +166,13 @@ def test_two_processes_of_two_devices_give_the_one_process_answer(tmp_path, lqr_
                              stderr=subprocess.PIPE, text=True) for i in range(2)]
     for run in runs:
         _, err = run.communicate(timeout=600)
-        assert run.returncode == 0, err
+        assert run.returncode == (3 if run is runs[0] else 0), err  # process 0 reports
     answers["2 processes, 2 devices each"] = json.loads(out.read_text())
     assert answers["1 process, 2 devices"]["devices"] == 2
     assert answers["2 processes, 2 devices each"]["processes"] == 2
     assert answers["2 processes, 2 devices each"]["devices"] == 4
     reference = answers["1 process, 1 device"]
+    assert reference["verdict"] == "missed" and reference["fraction_meeting"] < 1
     for label, answer in answers.items():
         assert answer["worst_plants"] == reference["worst_plants"], label  # every plant
         assert answer["metrics"] == reference["metrics"], label

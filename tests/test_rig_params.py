@@ -19,11 +19,12 @@ def test_a_parameter_file_names_a_base_and_overrides_some_keys(tmp_path):
     (tmp_path / "loop.json").write_text('{"base": "loop.json"}')
     (tmp_path / "bad.json").write_text('{"base": 3}')
     nominal = sysid.load_params("quanser2010")
-    a, plant = sysid.read_params(tmp_path / "a.json")
-    assert float(a.Ks) == 1.1 and plant is None
+    a, structure = sysid.read_params(tmp_path / "a.json")
+    assert float(a.Ks) == 1.1 and structure.recorded == frozenset()  # nothing recorded
     assert a.replace(Ks=nominal.Ks).to_dict() == nominal.to_dict()
-    b, plant = sysid.read_params(tmp_path / "b.json")
-    assert (float(b.Ks), float(b.Jl), plant) == (1.1, 0.003, "flexjoint")
+    b, structure = sysid.read_params(tmp_path / "b.json")
+    assert (float(b.Ks), float(b.Jl), structure.plant) == (1.1, 0.003, "flexjoint")
+    assert structure.recorded == {"plant"}
     with pytest.raises(sysid.ParamsError, match=r"leads back to .* \(a cycle\)"):
         sysid.read_params(tmp_path / "loop.json")
     with pytest.raises(sysid.ParamsError, match='"base" must name a parameter set'):
@@ -58,8 +59,8 @@ def test_params_command_writes_a_set_that_fit_reads(tmp_path, capsys):
                  "1.8", "--horizontal", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0 and "(2π · 1.8 Hz)² Jl − m g h" in text
-    written, plant = sysid.read_params(out)
-    assert plant == "flexjoint" and float(written.g) == 0.0 and float(written.Kt) == 0.011
+    written, structure = sysid.read_params(out)
+    assert structure.plant == "flexjoint" and float(written.g) == 0.0 and float(written.Kt) == 0.011
     jl = 0.06 * 0.45**2 / 3 + 0.05 * 0.45**2
     assert float(written.Ks) == pytest.approx((2 * math.pi * 1.8) ** 2 * jl)
     assert main(["params", "--out", str(out)]) == 2  # exists: not replaced without --force

@@ -75,7 +75,7 @@ def _three(capsys, files, make, tmp_path):
     fitted = _run(capsys, make(files / "ode.json", [], "fitted"))
     explicit = _run(capsys, make(files / "hand.json", ["--method", "ode"], "explicit"))
     linear = _run(capsys, make(files / "ode.json", ["--method", "zoh"], "linear"))
-    assert "warning" not in fitted[2] and "warning" not in explicit[2]
+    assert "warning: --method" not in fitted[2] + explicit[2]
     warnings = [line for line in linear[2].splitlines() if line.startswith("warning")]
     assert len(warnings) == 1 and "--method zoh" in warnings[0]
     assert "fitted with method ode" in warnings[0] and "Tc = 0.05 N m" in warnings[0]

@@ -39,7 +39,8 @@ def register(commands) -> None:
         "with --robust, for every sample of a parameter grid at once. Prints the design "
         "against the LQR baseline (Q = diag(170, 50, 0.2, 2), R = 1 for the flexible joint; "
         "for flexlink:N 170 on theta, 50 on each alpha_i, 0.2 on theta_dot, 2 on each "
-        "alpha_i_dot).",
+        "alpha_i_dot). Exit status 3 when the design misses a constraint (the JSON's "
+        "\"verdict\" \"infeasible\" and \"reasons\" name each and by how much).",
     )
     tun.set_defaults(handler=run, prog=tun.prog)
     add_params_arguments(tun)
