@@ -61,9 +61,12 @@ def test_fit_with_bounds_and_segments(tmp_path, capsys):
                    "--set", "Ks=1.0", "--bounds", "Ks=0.5:1.1,Jl=:0.01", "--segment", "1",
                    "--out", str(out)])
     printed = capsys.readouterr().out
-    assert status == 0
+    # pressed against its bound, Levenberg-Marquardt runs out of its 100 iterations: an
+    # unconverged fit is suspect (exit status 3), the output written all the same
+    assert status == 3 and "NOT converged after 100" in printed
     assert "Ks ended at its bound" in printed and "(at bound)" in printed
     result = json.loads((out / "result.json").read_text())
+    assert result["verdict"] == "suspect" and result["converged"] is False
     assert result["at_bound"] == ["Ks"] and result["params"]["Ks"]["value"] == pytest.approx(1.1)
     assert result["params"]["Ks"]["ci95"] is None and result["params"]["Jl"]["ci95"]
     assert result["segments"] == [10]  # the 10 s log in 1 s segments
