@@ -416,7 +416,7 @@ def _report(progress: ProgressCallback | None, tally: _Tally, target: float, met
     progress(Progress(
         task="tune", stage="target", iteration=len(tally.history), loss=float(loss),
         detail={"target": float(target), "met": bool(met), "settling": settling,
-                "evaluations": tally.evaluations, "missed": missed},
+                "evaluations": tally.evaluations},
         message=f"settling target {target:.4f} s {text}"))
 
 
@@ -617,8 +617,8 @@ def tune(
     ``progress`` receives a :class:`~sysid.progress.Progress` after each solve (task
     ``"tune"``, stage ``"target"``, ``iteration`` the solve's number, ``loss`` the solve's
     final objective, ``detail`` {target [s], met, settling [s] (measured, NaN if it does
-    not settle), evaluations (so far), missed (:func:`shortfalls`)}; its ``message`` names
-    the constraints missed and repeats word for word when the outcome does). A horizon
+    not settle), evaluations (so far)}; its ``message`` names the constraints missed
+    (:func:`shortfalls`) and repeats word for word when the outcome does). A horizon
     whose loop over the design set would need more than ``max_samples`` state samples
     (time samples × plants × n) is refused before any work
     (:class:`~sysid.WorkLimitError`, argument ``"horizon/dt"``).
