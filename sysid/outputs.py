@@ -15,6 +15,15 @@ atomic step, so at every instant the target is the complete previous output or t
 new one; where the file system lacks it, the previous output is renamed to
 ``.NAME.sysid-old-PID`` first and a later run recovers a half-done swap. SIGINT and SIGTERM
 are held back during the swap.
+
+Single files are recorded in their folder's manifest as one step with the files: the new
+manifest is written to a temporary name (where a full disk fails it, nothing is installed)
+before any file is renamed into place, and where a later rename fails the files installed
+so far are put back as they were, so a command never reports failure with its output in
+place. A ``.sysid-manifest.json`` that sysid did not write (a folder, a link, a user's file
+that is not JSON of the manifest's form) is refused when the file is planned, never
+replaced; so is a lock path that is a symbolic link (sysid's locks are plain files: a link
+is not removed, it may be the user's, nor followed).
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import json
 import os
 import shutil
 import signal
+import stat
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
@@ -137,9 +147,14 @@ class _Lock:
     def __init__(self, target: Path, label: str):
         self.path = target.with_name(f".{target.name}.sysid-lock")
         while True:
-            try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            try:  # never through a link: a link here is not sysid's, and is left alone
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW,
+                             0o644)
             except OSError as err:
+                if err.errno == errno.ELOOP or os.path.islink(self.path):
+                    raise OutputError(f"{label}: the lock path {self.path} is a symbolic link "
+                                      "(sysid's locks are plain files, and sysid does not "
+                                      "write through links); remove the link") from None
                 raise OutputError(f"{label}: cannot create the lock {self.path} "
                                   f"({err.strerror})") from None
             try:
@@ -471,9 +486,13 @@ class FileTargets:
     def commit(self, writers: Mapping[Path, Callable[[Path], None]], *,
                hook: Callable[[str], None] = _no_hook) -> None:
         """Write each planned file with ``writers[path](tmp)`` into a temporary file beside
-        it, then rename them all into place with signals held and record them in their
-        folders' manifests."""
+        it, write each folder's new manifest to its own temporary file, then, with signals
+        held, rename the files and the manifests into place. Either every file is installed
+        and recorded or, where a step fails, the installed ones are put back as they were
+        (a previous output restored, a new one removed) and the error names the file."""
         temporaries: dict[Path, Path] = {}
+        manifests: dict[Path, Path] = {}  # folder -> its staged manifest
+        folder_locks: list[int] = []
         try:
             for path, _label, _replaces in self.paths:
                 tmp = path.with_name(f".{path.name}.sysid-tmp-{os.getpid()}")
@@ -489,17 +508,44 @@ class FileTargets:
                                       "nothing was written")
                 if replaces:
                     _check_replaceable_file(path, label)
+            for folder, paths in _by_folder(p for p, _, _ in self.paths).items():
+                folder_locks.append(_lock_folder(folder))  # other runs update this manifest
+                manifests[folder] = _stage_manifest(
+                    folder, {path.name: _entry(temporaries[path], self.command)
+                             for path in paths})
+            hook("manifest")
             with _signals_held():
-                for path, _label, _replaces in self.paths:
-                    os.replace(temporaries[path], path)
-                    hook(f"installed {path.name}")
+                installed: list[tuple[Path, Path | None]] = []  # (target, its previous copy)
+                try:
+                    for path, _label, replaces in self.paths:
+                        installed.append((path, _install_file(temporaries[path], path,
+                                                              replace=replaces)))
+                        hook(f"installed {path.name}")
+                    for folder, staged in manifests.items():
+                        manifest = folder / MANIFEST
+                        _files_manifest(folder)  # still sysid's (or none)
+                        try:
+                            installed.append((manifest, _install_file(
+                                staged, manifest, replace=os.path.lexists(manifest))))
+                        except OSError as err:
+                            raise OutputError(f"cannot write {manifest} ({err.strerror}); "
+                                              "nothing was written") from None
+                except BaseException:
+                    for path, previous in reversed(installed):
+                        _uninstall_file(path, previous)
+                    raise
                 self.committed = True
-                for folder, names in _by_folder(p for p, _, _ in self.paths).items():
-                    _record_files(folder, names, self.command)
+                for _path, previous in installed:
+                    if previous is not None:
+                        _remove(previous)
+                for folder in manifests:
+                    _fsync_folder(folder)
         finally:
-            for tmp in temporaries.values():
+            for tmp in (*temporaries.values(), *manifests.values()):
                 with contextlib.suppress(FileNotFoundError):
                     tmp.unlink()
+            for fd in folder_locks:
+                os.close(fd)
             self.close()
 
     def __enter__(self) -> FileTargets:
@@ -515,25 +561,102 @@ class FileTargets:
         self._locks.clear()
 
 
-def _by_folder(paths: Iterable[Path]) -> dict[Path, list[str]]:
-    folders: dict[Path, list[str]] = {}
+def _by_folder(paths: Iterable[Path]) -> dict[Path, list[Path]]:
+    """``paths`` by their folder, one entry per real folder (so that one folder named two
+    ways gets one manifest and one lock), in a fixed order (so that runs that lock the same
+    folders never wait on each other in a cycle)."""
+    folders: dict[str, tuple[Path, list[Path]]] = {}
     for path in paths:
-        folders.setdefault(path.parent, []).append(path.name)
-    return folders
+        folders.setdefault(os.path.realpath(path.parent), (path.parent, []))[1].append(path)
+    return {folder: group for _, (folder, group) in sorted(folders.items())}
 
 
-def _record_files(folder: Path, names: list[str], command: str) -> None:
-    """Add ``names`` (just written in ``folder``) to the folder's manifest."""
-    fd = os.open(folder if str(folder) else ".", os.O_RDONLY | os.O_DIRECTORY)
+def _lock_folder(folder: Path) -> int:
+    """An exclusive ``flock`` on ``folder`` itself (held briefly: other runs update the same
+    manifest); returns the descriptor to close."""
+    fd = os.open(folder if str(folder) else ".", os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
+def _files_manifest(folder: Path, label: str | None = None) -> dict[str, Any]:
+    """The manifest that single output files in ``folder`` are added to: the folder's own,
+    or a new empty one where there is none. Raise :class:`~sysid.OutputError` (one line)
+    where ``.sysid-manifest.json`` is something sysid did not write (a folder, a link, a
+    user's file that is not JSON of sysid's manifest form): sysid never replaces it."""
+    path = Path(folder) / MANIFEST
+    prefix = f"{label}: " if label else ""
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)  # brief: other runs update the same manifest
-        manifest = read_manifest(folder) or {"kind": "files", "files": {}}
-        files = dict(manifest["files"])
-        for name in names:
-            files[name] = _entry(folder / name, command)
-        _write_atomically(folder / MANIFEST, _manifest_document(manifest["kind"], files))
-    finally:
-        os.close(fd)
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return {"kind": "files", "files": {}}
+    except OSError as err:
+        raise OutputError(f"{prefix}cannot read {path} ({err.strerror})") from None
+    manifest = read_manifest(folder) if stat.S_ISREG(mode) else None
+    if manifest is None:
+        what = ("a folder" if stat.S_ISDIR(mode) else "a symbolic link" if stat.S_ISLNK(mode)
+                else "not a regular file" if not stat.S_ISREG(mode)
+                else "not a sysid manifest (not JSON of sysid's manifest form)")
+        raise OutputError(f"{prefix}{path} is {what}; sysid records its outputs there and "
+                          "never replaces what it did not write: move it away or write into "
+                          "another folder")
+    return manifest
+
+
+def _write_synced(path: Path, text: str) -> None:
+    """Write ``text`` to the new file ``path`` and flush it to disk."""
+    with open(path, "x", encoding="utf-8") as stream:
+        stream.write(text)
+        stream.flush()
+        os.fsync(stream.fileno())
+
+
+def _stage_manifest(folder: Path, entries: Mapping[str, dict[str, Any]]) -> Path:
+    """Write ``folder``'s manifest with ``entries`` added to a temporary name beside it,
+    flushed to disk, and return that name (the caller renames it into place)."""
+    manifest = _files_manifest(folder)
+    files = {**manifest["files"], **entries}
+    staged = Path(folder) / f"{MANIFEST}.sysid-tmp-{os.getpid()}"
+    try:
+        with contextlib.suppress(FileNotFoundError):
+            staged.unlink()  # left by a killed run whose process id this one has now
+        _write_synced(staged, _manifest_document(manifest["kind"], files))
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            staged.unlink()
+        raise OutputError(f"cannot write {Path(folder) / MANIFEST} ({err.strerror}); "
+                          "nothing was written") from None
+    return staged
+
+
+def _install_file(staged: Path, target: Path, *, replace: bool) -> Path | None:
+    """Rename ``staged`` to ``target``; return where the previous ``target`` now is (None
+    when there was none), for :func:`_uninstall_file` or removal."""
+    if not replace:
+        if not _rename2(staged, target, _RENAME_NOREPLACE):
+            if os.path.lexists(target):
+                raise FileExistsError(errno.EEXIST, "appeared while sysid worked", str(target))
+            os.rename(staged, target)
+        return None
+    if _rename2(staged, target, _RENAME_EXCHANGE):
+        return staged  # now the previous file
+    previous = target.with_name(f".{target.name}.sysid-old-{os.getpid()}")
+    os.rename(target, previous)
+    try:
+        os.rename(staged, target)
+    except BaseException:
+        os.rename(previous, target)
+        raise
+    return previous
+
+
+def _uninstall_file(target: Path, previous: Path | None) -> None:
+    """Undo :func:`_install_file`: put the previous file back, or remove the new one."""
+    with contextlib.suppress(OSError):
+        if previous is None:
+            target.unlink()
+        else:
+            os.replace(previous, target)
 
 
 def _check_replaceable_file(path: Path, label: str) -> None:
@@ -565,8 +688,10 @@ def plan_file(targets: FileTargets, path: str | os.PathLike, *, force: bool,
     targets._locks.append(lock)
     try:
         with contextlib.suppress(OSError):
-            for name in os.listdir(path.parent):
-                if name.startswith(f".{path.name}.sysid-tmp-"):
+            for name in sorted(os.listdir(path.parent)):
+                if name.startswith(f".{path.name}.sysid-old-") and not os.path.lexists(path):
+                    os.rename(path.parent / name, path)  # a swap cut between its renames
+                elif name.startswith((f".{path.name}.sysid-tmp-", f".{path.name}.sysid-old-")):
                     _remove(path.parent / name)
         if path.is_symlink():
             raise OutputError(f"{label}: is a symbolic link; sysid does not write through "
@@ -584,6 +709,7 @@ def plan_file(targets: FileTargets, path: str | os.PathLike, *, force: bool,
             raise OutputError(f"{label}: file exists (pass --force to overwrite it)")
         if exists:
             _check_replaceable_file(path, label)
+        _files_manifest(path.parent, label)
     except BaseException:
         targets.close()
         raise
