@@ -70,6 +70,75 @@ def check_predictor_gain(gain: ArrayLike, plant: Plant) -> np.ndarray:
     return value
 
 
+def predictor_radius(params: Params, predictor_gain: ArrayLike, *, dt: float,
+                     plant: str | Plant | None = None) -> float:
+    """The spectral radius of Ad − L C, the one-step predictor's state matrix for
+    ``params`` of ``plant`` at sample time ``dt`` [s] (the exact ZOH of the linear model,
+    as the prediction-error fit keeps it, with ``method="ode"`` too: its linearisation at
+    rest). Below 1 the predictor forgets its start; at or above 1 its predictions grow
+    without bound."""
+    plant = get_plant(plant)
+    gain = np.asarray(predictor_gain, float)
+    ad, _ = discretize(params, dt, plant=plant)
+    rows = [plant.output_names.index(name) for name in plant.measured]
+    measure = np.asarray(plant.output_matrix(params), float)[np.asarray(rows)]
+    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(ad, float) - gain @ measure))))
+
+
+def check_predictor_stable(params: Params, predictor_gain: ArrayLike, *, dt: float,
+                           plant: str | Plant | None = None) -> float:
+    """:func:`predictor_radius`, refused with :class:`~sysid.ArgumentError` naming
+    ``predictor_gain`` (and the radius) unless it is below 1."""
+    radius = predictor_radius(params, predictor_gain, dt=dt, plant=plant)
+    if not radius < 1.0:  # NaN too
+        raise ArgumentError(f"predictor_gain makes the predictor unstable with these "
+                            f"parameters at dt {dt:g} s: the spectral radius of Ad - L C is "
+                            f"{radius:.6g}, not below 1 (use the gain a prediction-error fit "
+                            "of these parameters wrote)", argument="predictor_gain")
+    return radius
+
+
+def predictor_x0(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
+                 predictor_gain: ArrayLike, x0: ArrayLike, plant: str | Plant | None = None,
+                 method: str = "zoh", coulomb_smoothing: float | None = None,
+                 iterations: int = 5) -> np.ndarray:
+    """The predictor's initial state x̂_0 (n,) estimated on a record as the
+    prediction-error fit estimates it: minimising the one-step prediction errors, each
+    channel divided by its spread (the fit's criterion, ``y.std``), with the parameters and
+    the gain held. ``x0`` (n,) is the start; ``u`` (N,) [V], ``y`` (m, N) [rad], ``dt``
+    [s], as :func:`predict`. The linear predictor's errors are affine in x̂_0, so one
+    Gauss-Newton step (differences are exact) reaches the minimum; the nonlinear one takes
+    up to ``iterations``. On the record a prediction-error fit ran on this is the fit's own
+    x̂_0 (to the fit's tolerance), so ``predict(..., horizon=1)`` from it gives the fit's
+    ``prediction_fit_percent``; on another record it is that record's best start."""
+    y = np.asarray(y, float)
+    spread = y.std(axis=1)
+    weight = 1.0 / np.where(spread > 0, spread, 1.0)  # (m,)
+    state = np.asarray(x0, float).copy()
+
+    def errors(start):
+        predicted = predict(params, u, y, dt=dt, predictor_gain=predictor_gain, horizon=1,
+                            x0=start, plant=plant, method=method,
+                            coulomb_smoothing=coulomb_smoothing)
+        return ((predicted.T - y) * weight[:, None]).ravel()
+
+    current = errors(state)
+    for _ in range(iterations):
+        steps = 1e-4 * np.maximum(1.0, np.abs(state))
+        jacobian = np.stack([(errors(state + h * e) - current) / h
+                             for h, e in zip(steps, np.eye(state.size), strict=True)], axis=1)
+        step = np.linalg.lstsq(jacobian, -current, rcond=None)[0]
+        trial = state + step
+        candidate = errors(trial)
+        if not (np.all(np.isfinite(candidate)) and candidate @ candidate <= current @ current):
+            break
+        done = candidate @ candidate >= (1 - 1e-12) * (current @ current)
+        state, current = trial, candidate
+        if done or method == "zoh":
+            break
+    return state
+
+
 def linear_predictor(ad, bd, measure, gain, applied, y, x0, *, outputs: bool = False):
     """The one-step predictor x̂_{k+1} = (Ad − L C) x̂_k + Bd u_eff,k + L y_k of the linear
     model from ``x0`` (n,): its states x̂_{k|k−1} (N, n), or with ``outputs`` the predicted
@@ -153,7 +222,9 @@ def predict(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
     ``method="ode"`` predicts with the nonlinear model (its extended predictor, and the
     simulations from each predicted state; ``coulomb_smoothing`` as in
     :func:`~sysid.simulate`; a batch past ``max_samples`` state samples is refused before
-    any work, :class:`~sysid.WorkLimitError`). Float64 needs ``jax_enable_x64``."""
+    any work, :class:`~sysid.WorkLimitError`). A gain whose predictor is unstable with
+    ``params`` (:func:`check_predictor_stable`) is refused, :class:`~sysid.ArgumentError`.
+    Float64 needs ``jax_enable_x64``."""
     from .model import COULOMB_SMOOTHING
 
     plant = get_plant(plant)
@@ -163,6 +234,7 @@ def predict(params: Params, u: ArrayLike, y: ArrayLike, *, dt: float,
         raise ArgumentError(f"method must be 'zoh' or 'ode', got {method!r}",
                             argument="method")
     smoothing = COULOMB_SMOOTHING if coulomb_smoothing is None else float(coulomb_smoothing)
+    check_predictor_stable(params, gain, dt=dt, plant=plant)
     if method == "ode":
         return _predict_nonlinear(params, u, y, dt=dt, gain=gain, horizon=horizon, x0=x0,
                                   plant=plant, coulomb_smoothing=smoothing,

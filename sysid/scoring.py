@@ -14,7 +14,7 @@ from .fit_result import _fit_percent, free_run
 from .identify import fit
 from .metrics import WhitenessTest
 from .model import COULOMB_SMOOTHING
-from .params import Params
+from .params import Params, as_params
 from .plants import Plant, get_plant
 
 
@@ -52,12 +52,17 @@ def compare(
 
     With a finite ``horizon`` K (samples) each record is also predicted K samples ahead
     (:func:`sysid.prediction.predict`) by the innovations predictor of ``predictor_gain`` L
-    (n, m; a prediction-error fit's ``predictor_gain``), from the same initial state, and
-    scored (``prediction_fit_percent``); with ``method="ode"`` by the nonlinear model's
-    extended predictor. Without a gain the model has no noise model and, as in MATLAB, its
-    K-step prediction is the simulation."""
-    from .prediction import check_horizon, check_predictor_gain, predict
+    (n, m; a prediction-error fit's ``predictor_gain``), from the initial state that
+    minimises its one-step prediction errors (:func:`sysid.prediction.predictor_x0`, the
+    criterion of the prediction-error fit: on the fitted record K = 1 gives the fit's
+    ``prediction_fit_percent``), and scored (``prediction_fit_percent``); with
+    ``method="ode"`` by the nonlinear model's extended predictor. A gain whose predictor is
+    unstable with ``params`` (spectral radius of Ad − L C ≥ 1) is refused,
+    :class:`~sysid.ArgumentError`. Without a gain the model has no noise model and, as in
+    MATLAB, its K-step prediction is the simulation."""
+    from .prediction import check_horizon, check_predictor_gain, predict, predictor_x0
 
+    as_params(params, "params")
     plant = get_plant(plant)
     horizon = check_horizon(horizon)
     if predictor_gain is not None:
@@ -86,10 +91,13 @@ def compare(
         y = _measured(record, plant)
         if predictor_gain is None:  # no noise model: the prediction is the simulation
             predicted = np.asarray(plant.outputs(params, states))[:, rows]
-        else:
-            predicted = predict(params, np.asarray(record.u, float), y, dt=float(record.dt),
-                                predictor_gain=predictor_gain, horizon=horizon, x0=x0,
-                                plant=plant, method=method,
+        else:  # the predictor starts where the prediction-error criterion puts it
+            u, dt = np.asarray(record.u, float), float(record.dt)
+            start = predictor_x0(params, u, y, dt=dt, predictor_gain=predictor_gain, x0=x0,
+                                 plant=plant, method=method,
+                                 coulomb_smoothing=coulomb_smoothing)
+            predicted = predict(params, u, y, dt=dt, predictor_gain=predictor_gain,
+                                horizon=horizon, x0=start, plant=plant, method=method,
                                 coulomb_smoothing=coulomb_smoothing)
         predictions.append(predicted)
         scores.append({c: _fit_percent(y[i], predicted[:, i])

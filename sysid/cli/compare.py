@@ -5,7 +5,6 @@ one DIR/compare-K.png per log)."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import numpy as np
 
 import sysid
 
-from ..prediction import check_horizon, check_predictor_gain
+from ..prediction import check_horizon, check_predictor_gain, check_predictor_stable
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -24,6 +23,7 @@ from ._common import (
     add_plant_argument,
     commit_folder,
     fit_cells,
+    json_text,
     parameters,
     plan_folder,
     read_json_object,
@@ -96,6 +96,13 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--predictor makes K-step predictions: give --horizon K too")
     gain = None if args.predictor is None else _predictor_gain(args.predictor, plant)
     records = read_logs(args.data, args, flag="DATA")
+    if gain is not None:
+        for dt in sorted({float(record.dt) for record in records}):
+            try:
+                check_predictor_stable(params, gain, dt=dt, plant=plant)
+            except sysid.ArgumentError as err:
+                raise CommandError(f"--predictor {args.predictor}: key 'predictor_gain': "
+                                   f"{err}") from None
     inputs = [str(r.metadata.get("source", "")) for r in records]
     if args.params not in sysid.NAMED_SETS:
         inputs.append(args.params)
@@ -157,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     def fill(folder: Path) -> None:
         from ..plots import plot_fit
 
-        (folder / "compare.json").write_text(json.dumps(document, indent=2) + "\n")
+        (folder / "compare.json").write_text(json_text(document))
         for k, (record, states) in enumerate(zip(records, comparison.states, strict=True),
                                              start=1):
             predicted = np.asarray(plant.outputs(params, states))[:, rows]
