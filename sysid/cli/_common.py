@@ -173,9 +173,34 @@ def commit_folder(target: outputs.FolderTarget, fill: Callable[[Path], object]):
         raise CommandError(f"cannot write {target.label} ({err.strerror})", status=1) from None
 
 
+def json_text(document: dict) -> str:
+    """``document`` as indented, strict JSON (what every command writes): a number that is
+    not finite (NaN, ±inf; no JSON number can hold it) is written as null, and the key
+    ``"non_finite"`` lists each one by its place (``"logs[0].fit_percent.theta"``) with
+    what it was (``"nan"``, ``"inf"``, ``"-inf"``), so a reader sees why it is null."""
+    replaced: dict[str, str] = {}
+
+    def strict(value, where: str):
+        if isinstance(value, dict):
+            return {key: strict(item, f"{where}.{key}" if where else str(key))
+                    for key, item in value.items()}
+        if isinstance(value, list | tuple):
+            return [strict(item, f"{where}[{k}]") for k, item in enumerate(value)]
+        if isinstance(value, float | np.floating) and not math.isfinite(value):
+            replaced[where] = "nan" if math.isnan(value) else "inf" if value > 0 else "-inf"
+            return None
+        return value
+
+    clean = strict(document, "")
+    if replaced:
+        clean["non_finite"] = {**clean.get("non_finite", {}), **replaced}
+    return json.dumps(clean, indent=2, allow_nan=False) + "\n"
+
+
 def json_writer(document: dict) -> Callable[[Path], None]:
-    """A writer of ``document`` as indented JSON, for :func:`commit_files`."""
-    return lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n")
+    """A writer of ``document`` as strict JSON (:func:`json_text`), for
+    :func:`commit_files`."""
+    return lambda tmp: tmp.write_text(json_text(document))
 
 
 def json_and_plot_paths(args: argparse.Namespace, command: str

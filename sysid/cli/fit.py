@@ -4,7 +4,6 @@ output folder (result.json, params.json, fit.png)."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -25,6 +24,7 @@ from ._common import (
     add_plant_argument,
     commit_folder,
     fit_cells,
+    json_text,
     max_samples,
     parameters,
     plan_folder,
@@ -285,7 +285,7 @@ def _write_fit(target, result, records, checks, comparison, validation, args, *,
     }
 
     def fill(folder: Path) -> None:
-        (folder / "result.json").write_text(json.dumps(document, indent=2) + "\n")
+        (folder / "result.json").write_text(json_text(document))
         sysid.save_params(result.params, folder / "params.json", plant=result.plant)
         states = [*result.states, *([] if comparison is None else comparison.states)]
         predicted = [np.asarray(plant.outputs(result.params, x)) for x in states]

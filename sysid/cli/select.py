@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ from ._common import (
     add_output_options,
     add_params_arguments,
     commit_folder,
+    json_text,
     max_samples,
     parameters,
     plan_folder,
@@ -151,7 +151,7 @@ def _write(target, selection, records, checks, args, *, title: str) -> None:
     best = selection.best
 
     def fill(folder: Path) -> None:
-        (folder / "select.json").write_text(json.dumps(document, indent=2) + "\n")
+        (folder / "select.json").write_text(json_text(document))
         sysid.save_params(best.fit.params, folder / "params.json", plant=best.candidate.plant)
         shown = {}
         for rank, r in enumerate(selection.ranked[:3], start=1):

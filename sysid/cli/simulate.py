@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from ._common import (
     commit_files,
     file_targets,
     initial_state,
+    json_text,
     parameters,
     plan_file,
     record_length,
@@ -167,8 +167,7 @@ def run_synth(args: argparse.Namespace) -> int:
     plain = dataclasses.replace(log, metadata={})
     commit_files(targets, {
         out: lambda tmp: data.save_experiment(plain, tmp, overwrite=True),
-        sidecar: lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n",
-                                            encoding="utf-8"),
+        sidecar: lambda tmp: tmp.write_text(json_text(document), encoding="utf-8"),
     })
     print(f"wrote {n} rows to {args.out} and its sidecar {sidecar.name} "
           f"({label}, {args.method}, {n * dt:g} s at {dt * 1e3:g} ms)")
