@@ -4,7 +4,11 @@ of this process and, with the multi-controller flags, over processes and hosts."
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
+import sys
+import tempfile
 
 import jax
 import numpy as np
@@ -24,6 +28,7 @@ from ._common import (
     max_samples,
     parameters,
     read_json_object,
+    report,
 )
 
 LIMIT_FLAGS = {"max_settling": "tip_settling_s", "max_overshoot_pct": "tip_overshoot_pct",
@@ -71,6 +76,9 @@ def register(commands) -> None:
     cmd.add_argument("--process-id", type=int, metavar="I")
     cmd.add_argument("--cluster", action="store_true",
                      help="join the processes JAX finds in the environment (SLURM, Open MPI)")
+    cmd.add_argument("--join-timeout", type=float, default=60.0, metavar="SECONDS",
+                     help="multi-process: how long to wait for every process to join "
+                     "(default 60); past it the command ends with one line, status 2")
     add_output_options(cmd)
     cmd.set_defaults(plot=None)
 
@@ -136,17 +144,78 @@ def _join_processes(args) -> None:
                                f"{args.num_processes - 1}")
     elif not args.cluster:
         return
+    timeout = args.join_timeout
+    if not (math.isfinite(timeout) and 1 <= timeout <= 86400):
+        raise CommandError(f"--join-timeout must be a number of seconds in 1 … 86400, got "
+                           f"{timeout:g}")
     # CPU devices talk through gloo (no effect on accelerators, which bring their own)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    try:
-        if args.cluster:
-            jax.distributed.initialize()
-        else:
-            jax.distributed.initialize(coordinator_address=args.coordinator,
-                                       num_processes=args.num_processes,
-                                       process_id=args.process_id)
-    except (RuntimeError, ValueError) as err:
-        raise CommandError(f"cannot join the processes: {err}", status=1) from None
+    where = "the processes of the environment" if args.cluster else (
+        f"process {args.process_id} of {args.num_processes} at {args.coordinator}")
+    print(f"{args.prog}: {where}: waiting up to {timeout:g} s for all processes to join "
+          "(--join-timeout)", file=sys.stderr, flush=True)
+    options = {"initialization_timeout": max(1, math.ceil(timeout))}
+    if not args.cluster:
+        options.update(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                       process_id=args.process_id)
+    failure, log = _initialize_distributed(options)
+    if failure is None:
+        return
+    if "DEADLINE_EXCEEDED" in log:
+        message = (f"cannot join the processes: {where}: not all processes joined within "
+                   f"--join-timeout {timeout:g} s (start every process, with the same "
+                   "--coordinator and --num-processes, or wait longer)")
+    else:
+        detail = next((line.strip() for line in log.splitlines()
+                       if "Status" in line or "status" in line), "") or str(failure)
+        message = f"cannot join the processes: {where}: {detail}"
+    # the failed runtime cannot be shut down cleanly, and JAX's own exit hook would print
+    # its C++ complaints: end this process now, with the one line
+    report(args.prog, message)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(2)
+
+
+def _initialize_distributed(options: dict) -> tuple[Exception | None, str]:
+    """``jax.distributed.initialize(**options)`` with the native runtime's log (file
+    descriptor 2) captured; returns (the exception or None, that log). A peer that never
+    comes is an exception here, not an abort: JAX's client, by default, ends the process
+    (SIGABRT, a C++ stack) when joining fails, so its error callback is replaced for this
+    call by one that leaves the failure to ``initialize`` to raise."""
+    from jax._src import distributed
+
+    runtime = getattr(distributed, "_jax", None)
+    real_client = getattr(runtime, "get_distributed_runtime_client", None)
+
+    def client(*positional, **keywords):
+        keywords.setdefault("missed_heartbeat_callback", lambda *status: None)
+        return real_client(*positional, **keywords)
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    failure: Exception | None = None
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            if real_client is not None:
+                runtime.get_distributed_runtime_client = client
+            try:
+                jax.distributed.initialize(**options)
+            except Exception as err:  # noqa: BLE001  (the runtime's errors are plain)
+                failure = err
+                with contextlib.suppress(Exception):
+                    jax.distributed.shutdown()
+        finally:
+            if real_client is not None:
+                runtime.get_distributed_runtime_client = real_client
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        log = captured.read().decode("utf-8", "replace")
+    if failure is None and log:
+        sys.stderr.write(log)  # a successful join's own messages are the user's to see
+    return failure, log
 
 
 def run(args: argparse.Namespace) -> int:
