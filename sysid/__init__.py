@@ -15,6 +15,7 @@ from . import limits as limits
 from . import outputs as outputs
 from . import plants as plants
 from . import prediction as prediction
+from . import rig as rig
 from . import shaping as shaping
 from . import signals as signals
 from .analysis import EmpiricalFrequencyResponse as EmpiricalFrequencyResponse

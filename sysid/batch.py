@@ -31,7 +31,7 @@ from .fit_problem import _coordinates, _linearize, _Problem, _residuals, _segmen
 from .fit_result import Z95
 from .identify import CHI2_GAIN, DEFAULT_FREE, _objective
 from .limits import MAX_STATE_SAMPLES, check_work
-from .params import PARAM_NAMES, Params
+from .params import PARAM_NAMES, Params, as_params
 from .plants import Plant, get_plant
 
 MAX_DAMPING = 1e12
@@ -154,7 +154,10 @@ def fit_batch(
 
     plant = get_plant(plant)
     records = [experiments] if hasattr(experiments, "u") else list(experiments)
-    starts = [init] if isinstance(init, Params) else list(init)
+    single = isinstance(init, Params | Mapping) or not isinstance(init, Sequence)
+    starts = [as_params(init, "init")] if single else list(init)
+    for k, start in enumerate(starts):
+        as_params(start, f"init[{k}]")
     if not records or not starts:
         raise ArgumentError("fit_batch needs at least one record and one start",
                             argument="experiments")

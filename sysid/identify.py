@@ -50,7 +50,7 @@ from .fit_result import _summarise
 from .folds import check_folds, fold_check, fold_pieces
 from .limits import MAX_STATE_SAMPLES
 from .model import COULOMB_SMOOTHING
-from .params import PARAM_NAMES, Params
+from .params import PARAM_NAMES, Params, as_params
 from .plants import Plant, get_plant
 from .progress import Progress
 from .zoh import discretize
@@ -180,6 +180,7 @@ def fit(
     Stops when the relative decrease of the loss and the step are below ``tolerance``.
     Raises :class:`FitError` if the start cannot be simulated or the fit diverges.
     """
+    as_params(init, "init")
     plant = get_plant(plant)
     if ci not in CI_METHODS:
         raise ArgumentError(f"ci must be one of {CI_METHODS}, got {ci!r}", argument="ci")

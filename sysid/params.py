@@ -367,6 +367,18 @@ def from_dict(values: Mapping[str, object], *, source: str = "parameters",
     return Params(**validate(values, source=source, ranges=ranges))
 
 
+def as_params(value: object, argument: str) -> Params:
+    """``value`` if it is a :class:`Params`; :class:`~sysid.ParamsError` naming ``argument``
+    otherwise (a plain dict of values too: the functions take checked parameters). The one
+    entry check of ``fit``, ``fit_batch``, ``simulate`` and ``compare``."""
+    if isinstance(value, Params):
+        return value
+    what = "a dict" if isinstance(value, Mapping) else f"a {type(value).__name__}"
+    raise ParamsError(f"{argument} must be a sysid.Params, got {what}; make one with "
+                      "sysid.params.from_dict(values) or sysid.load_params(name_or_path)",
+                      argument=argument)
+
+
 # --- joint stiffness from the spring geometry (MODEL.md §4, Quanser config_rotflex.m) -------
 
 _INCH = 0.0254

@@ -37,7 +37,7 @@ from .data import Experiment
 from .errors import ArgumentError
 from .errors import SimulationError as SimulationError
 from .model import COULOMB_SMOOTHING
-from .params import Params
+from .params import Params, as_params
 from .plants import FLEXJOINT, Plant, get_plant
 from .stepper import adaptive_step, tsit5_step
 from .tolerances import DEFAULT_TOLERANCES
@@ -293,6 +293,7 @@ def check_dt(dt: ArrayLike, *, argument: str = "dt") -> None:
 def _checked_inputs(params, u, x0, *, dt, method, plant, autodiff):
     """The checks :func:`simulate` and :func:`simulate_reduce` share: (plant, u, x0) as a
     :class:`Plant`, a float array (..., N) and an array (..., n) of its dtype."""
+    as_params(params, "params")
     plant = get_plant(plant)
     if method not in METHODS:
         raise ArgumentError(f"method must be one of {METHODS}, got {method!r}", argument="method")
