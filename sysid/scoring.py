@@ -23,7 +23,8 @@ class Comparison(NamedTuple):
     initial state ``x0`` (n,), the simulated ``states`` (N, n), ``fit_percent`` and
     ``whiteness`` per measured channel (of the simulation). With a finite ``horizon`` K,
     ``predictions`` (N, m) are each record's measured channels predicted K samples ahead
-    and ``prediction_fit_percent`` their FIT per channel (None when ``horizon`` is inf)."""
+    and ``prediction_fit_percent`` their FIT per channel, and ``prediction_x0`` (n,) per
+    record the predictor's initial state (None when ``horizon`` is inf or without a gain)."""
 
     x0: list[np.ndarray]
     states: list[np.ndarray]
@@ -32,6 +33,7 @@ class Comparison(NamedTuple):
     horizon: float = math.inf
     predictions: list[np.ndarray] | None = None
     prediction_fit_percent: list[dict[str, float]] | None = None
+    prediction_x0: list[np.ndarray] | None = None
 
 
 def compare(
@@ -86,7 +88,7 @@ def compare(
     if horizon == math.inf:
         return comparison
     rows = [plant.output_names.index(name) for name in plant.measured]
-    predictions, scores = [], []
+    predictions, scores, starts = [], [], []
     for record, x0, states in zip(records, comparison.x0, comparison.states, strict=True):
         y = _measured(record, plant)
         if predictor_gain is None:  # no noise model: the prediction is the simulation
@@ -99,8 +101,10 @@ def compare(
             predicted = predict(params, u, y, dt=dt, predictor_gain=predictor_gain,
                                 horizon=horizon, x0=start, plant=plant, method=method,
                                 coulomb_smoothing=coulomb_smoothing)
+            starts.append(start)
         predictions.append(predicted)
         scores.append({c: _fit_percent(y[i], predicted[:, i])
                        for i, c in enumerate(plant.measured)})
     return comparison._replace(horizon=horizon, predictions=predictions,
-                               prediction_fit_percent=scores)
+                               prediction_fit_percent=scores,
+                               prediction_x0=starts if predictor_gain is not None else None)

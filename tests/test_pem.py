@@ -353,7 +353,7 @@ def test_nonlinear_k_step_prediction_runs_each_predicted_state_ahead():
     horizon = 6
     comparison = sysid.compare(log, rough, method="ode", horizon=horizon, predictor_gain=gain)
     predicted = comparison.predictions[0]
-    x0 = np.asarray(comparison.x0[0], float)
+    x0 = np.asarray(comparison.prediction_x0[0], float)  # the predictor's own start
     c = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
     applied = np.asarray(effective_input(rough, log.u))
     states, ran = extended_predictor_states(rough, applied, y, x0, DT, gain, c,

@@ -156,9 +156,12 @@ def run(args: argparse.Namespace) -> int:
     if predicting:
         document.update(horizon=int(horizon), predictor=args.predictor,
                         prediction_fit_percent=mean_of(comparison.prediction_fit_percent))
-        for entry, scores in zip(document["logs"], comparison.prediction_fit_percent,
-                                 strict=True):
+        for k, (entry, scores) in enumerate(zip(document["logs"],
+                                                comparison.prediction_fit_percent,
+                                                strict=True)):
             entry["prediction_fit_percent"] = scores
+            if comparison.prediction_x0 is not None:  # the start the PEM criterion gives
+                entry["prediction_x0"] = [float(v) for v in comparison.prediction_x0[k]]
     rows = [plant.output_names.index(c) for c in plant.measured]
 
     def fill(folder: Path) -> None:
