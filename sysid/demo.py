@@ -13,7 +13,6 @@ This is an edge module (files, figures, progress lines), not part of the core AP
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import time
 from collections.abc import Callable
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, control, data, identify, scoring, shaping
+from .outputs import json_text
 from .params import load_params
 from .progress import Progress
 
@@ -188,7 +188,7 @@ def run(out: Path, *, log_name: str = "quanser2010_prbs.csv",
         "tuned_shaper": tuned.shaper.to_dict() if tuned.shaper is not None else None,
         "tune_seconds": tune_seconds, "seconds": time.perf_counter() - started,
     }
-    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "result.json").write_text(json_text(result))
     (out / "report.md").write_text(_report(result))
     return result
 

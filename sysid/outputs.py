@@ -35,6 +35,7 @@ import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -43,6 +44,8 @@ import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
 
 from .errors import OutputError
 
@@ -93,6 +96,30 @@ def _manifest_document(kind: str, files: Mapping[str, dict[str, Any]]) -> str:
 
     return json.dumps({"kind": kind, "written_by": f"sysid {__version__}",
                        "files": dict(sorted(files.items()))}, indent=2) + "\n"
+
+
+def json_text(document: dict) -> str:
+    """``document`` as indented, strict JSON (what every command writes): a number that is
+    not finite (NaN, ±inf; no JSON number can hold it) is written as null, and the key
+    ``"non_finite"`` lists each one by its place (``"logs[0].fit_percent.theta"``) with
+    what it was (``"nan"``, ``"inf"``, ``"-inf"``), so a reader sees why it is null."""
+    replaced: dict[str, str] = {}
+
+    def strict(value, where: str):
+        if isinstance(value, dict):
+            return {key: strict(item, f"{where}.{key}" if where else str(key))
+                    for key, item in value.items()}
+        if isinstance(value, list | tuple):
+            return [strict(item, f"{where}[{k}]") for k, item in enumerate(value)]
+        if isinstance(value, float | np.floating) and not math.isfinite(value):
+            replaced[where] = "nan" if math.isnan(value) else "inf" if value > 0 else "-inf"
+            return None
+        return value
+
+    clean = strict(document, "")
+    if replaced:
+        clean["non_finite"] = {**clean.get("non_finite", {}), **replaced}
+    return json.dumps(clean, indent=2, allow_nan=False) + "\n"
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -> None:

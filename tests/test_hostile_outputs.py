@@ -24,9 +24,9 @@ from test_hostile import _small, snapshot
 import sysid
 from sysid import control, outputs
 from sysid.cli import main
-from sysid.cli._common import json_text
 from sysid.data import shipped_log
 from sysid.errors import OutputError
+from sysid.outputs import json_text
 
 SIMULATE = ["simulate", "--params", "quanser2010", "--input", "step:1", "--duration", "0.1",
             "--dt", "0.002", "--out", "sim.csv"]

@@ -4,7 +4,6 @@ parameters, records and inputs, and the planning and committing of outputs."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 import signal
@@ -19,6 +18,7 @@ import sysid
 from .. import data, limits, outputs, signals
 from .._checks import parse_json
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
+from ..outputs import json_text
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
 from ..tables import read_table
@@ -171,30 +171,6 @@ def commit_folder(target: outputs.FolderTarget, fill: Callable[[Path], object]):
         raise CommandError(str(err), status=1) from None
     except OSError as err:
         raise CommandError(f"cannot write {target.label} ({err.strerror})", status=1) from None
-
-
-def json_text(document: dict) -> str:
-    """``document`` as indented, strict JSON (what every command writes): a number that is
-    not finite (NaN, ±inf; no JSON number can hold it) is written as null, and the key
-    ``"non_finite"`` lists each one by its place (``"logs[0].fit_percent.theta"``) with
-    what it was (``"nan"``, ``"inf"``, ``"-inf"``), so a reader sees why it is null."""
-    replaced: dict[str, str] = {}
-
-    def strict(value, where: str):
-        if isinstance(value, dict):
-            return {key: strict(item, f"{where}.{key}" if where else str(key))
-                    for key, item in value.items()}
-        if isinstance(value, list | tuple):
-            return [strict(item, f"{where}[{k}]") for k, item in enumerate(value)]
-        if isinstance(value, float | np.floating) and not math.isfinite(value):
-            replaced[where] = "nan" if math.isnan(value) else "inf" if value > 0 else "-inf"
-            return None
-        return value
-
-    clean = strict(document, "")
-    if replaced:
-        clean["non_finite"] = {**clean.get("non_finite", {}), **replaced}
-    return json.dumps(clean, indent=2, allow_nan=False) + "\n"
 
 
 def json_writer(document: dict) -> Callable[[Path], None]:
