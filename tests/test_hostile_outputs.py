@@ -202,6 +202,21 @@ def test_json_text_is_strict_and_says_why_a_value_is_null():
     assert "non_finite" not in json.loads(json_text({"a": 1.0}))
 
 
+def test_a_fit_with_an_unidentifiable_parameter_writes_strict_json(tmp_path, monkeypatch,
+                                                                    capsys):
+    """m acts only through gravity, which the horizontal rig lacks: its Jacobian column is
+    zero and the condition number infinite, once written as a bare ``Infinity``."""
+    monkeypatch.chdir(tmp_path)
+    _small(tmp_path)
+    assert main(["fit", "log.csv", "--init", "quanser2010", "--free", "Ks,Jl,m",
+                 "--out", "out"]) == 0
+    capsys.readouterr()
+    text = (tmp_path / "out" / "result.json").read_text()
+    document = json.loads(text, parse_constant=lambda token: pytest.fail(f"bare {token}"))
+    assert document["identifiability"]["condition_number"] is None
+    assert document["non_finite"]["identifiability.condition_number"] == "inf"
+
+
 @pytest.fixture(scope="module")
 def pem_fit():
     """A prediction-error fit of a closed-loop log (the audit's pemfixture, 1500 samples)."""
