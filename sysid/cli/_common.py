@@ -4,7 +4,6 @@ parameters, records and inputs, and the planning and committing of outputs."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 import signal
@@ -21,6 +20,7 @@ from .. import data, limits, outputs, signals
 from .._checks import parse_json
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
 from ..model import COULOMB_SMOOTHING
+from ..outputs import json_text
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
 from ..structure import ModelStructure
@@ -182,8 +182,9 @@ def commit_folder(target: outputs.FolderTarget, fill: Callable[[Path], object]):
 
 
 def json_writer(document: dict) -> Callable[[Path], None]:
-    """A writer of ``document`` as indented JSON, for :func:`commit_files`."""
-    return lambda tmp: tmp.write_text(json.dumps(document, indent=2) + "\n")
+    """A writer of ``document`` as strict JSON (:func:`json_text`), for
+    :func:`commit_files`."""
+    return lambda tmp: tmp.write_text(json_text(document))
 
 
 def json_and_plot_paths(args: argparse.Namespace, command: str
