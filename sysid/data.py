@@ -25,6 +25,7 @@ from ._checks import parse_json
 from .archives import loadmat, read_mat, read_npz, reason, short
 from .errors import ArgumentError
 from .errors import DataError as DataError
+from .limits import MAX_STATE_SAMPLES, MIN_STATES
 from .params import PARAM_NAMES
 from .tables import DELIMITERS, TEXT_SUFFIXES, column_position, read_table
 
@@ -38,6 +39,11 @@ SIGNAL_UNITS: dict[str, str] = {"t": "s", "u": "V", "theta": "rad", "alpha": "ra
 MIN_SAMPLES = 10
 """Fewest samples an experiment may have."""
 
+MAX_ROWS = MAX_STATE_SAMPLES // MIN_STATES
+"""Default ceiling on the samples :func:`load_experiment` reads from one file: every use of
+a log (a simulation, a fit's Jacobian) costs at least the 4 states of the flexible joint
+per sample, so a longer log is past the default work ceiling of any command anyway."""
+
 TIME_TOLERANCE = 1e-6
 """Default largest relative deviation of a time step from the median step (printed-decimal
 rounding of the times stays far below it)."""
@@ -45,10 +51,22 @@ rounding of the times stays far below it)."""
 ANGLE_UNITS = ("rad", "deg")
 
 PROVENANCE_KEYS = ("source", "format", "delimiter", "columns", "file_units", "time_unit",
-                   "scale", "crop", "resample")
+                   "time_tolerance", "scale", "crop", "resample")
 """The ``metadata`` entries of an :class:`Experiment` that say how it was read."""
 
 
+
+
+DT_AGREEMENT = 0.01
+"""Largest relative difference an :class:`Experiment`'s ``dt`` may have from the mean step
+of its ``t`` (a crop of a jittery clock differs a little; a mistyped ``dt`` by far more)."""
+
+
+def _private(array: Any) -> bool:
+    """Whether ``array`` is already what an :class:`Experiment` keeps: a read-only float64
+    array that owns its memory (a loader's, or another record's), so no copy is needed."""
+    return (isinstance(array, np.ndarray) and array.dtype == np.float64 and array.base is None
+            and not array.flags.writeable)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -59,7 +77,8 @@ class Experiment:
     - ``u`` (N,) V — motor voltage applied (held) on [t_k, t_{k+1}).
     - ``theta`` (N,) rad — measured hub angle at t_k.
     - ``alpha`` (N,) rad — measured joint deflection at t_k.
-    - ``dt`` s — the sample time, (t_{N-1} − t_0)/(N − 1).
+    - ``dt`` s — the sample time, (t_{N-1} − t_0)/(N − 1) (one that differs from that by
+      more than :data:`DT_AGREEMENT` raises :class:`~sysid.ArgumentError`).
     - ``metadata`` — where it came from: ``source`` (path), ``format``, ``units`` of the
       signals here, ``file_units`` of the angles in the file, ``columns`` (our name → the
       file's), and ``sidecar`` (the JSON sidecar's content) when there is one.
@@ -74,9 +93,11 @@ class Experiment:
 
     def __post_init__(self):
         for name in SIGNALS:
-            array = np.array(getattr(self, name), dtype=float)  # a private, read-only copy
-            array.setflags(write=False)
-            object.__setattr__(self, name, array)
+            given = getattr(self, name)
+            if not _private(given):
+                given = np.array(given, dtype=float)  # a private, read-only copy
+                given.setflags(write=False)
+            object.__setattr__(self, name, given)
         shapes = {name: getattr(self, name).shape for name in SIGNALS}
         if len(set(shapes.values())) != 1 or len(shapes["t"]) != 1:
             culprit = "t" if len(shapes["t"]) != 1 else next(
@@ -85,6 +106,13 @@ class Experiment:
                                 argument=culprit)
         object.__setattr__(self, "dt", float(self.dt))
         object.__setattr__(self, "metadata", dict(self.metadata))
+        n = self.t.shape[0]
+        span = float(self.t[-1] - self.t[0]) / (n - 1) if n >= 2 else self.dt
+        if not (math.isfinite(self.dt) and self.dt > 0
+                and abs(span - self.dt) <= DT_AGREEMENT * self.dt):
+            raise ArgumentError(f"dt = {self.dt!r} s contradicts t, whose samples are "
+                                f"{span!r} s apart on average ((t[-1] - t[0]) / (N - 1)); "
+                                "give the sample time of t", argument="dt")
 
     @property
     def n(self) -> int:
@@ -182,6 +210,7 @@ def load_experiment(
     stop: float | None = None,
     resample: float | None = None,
     time_tolerance: float = TIME_TOLERANCE,
+    max_rows: float | None = MAX_ROWS,
 ) -> Experiment:
     """Read a log as recorded: delimited text (``.csv``, ``.txt``, ``.tsv``, ``.dat``:
     :func:`~sysid.tables.read_table`), ``.npz`` (named arrays), ``.mat`` (variables), or a
@@ -197,13 +226,17 @@ def load_experiment(
       for a tip deflection in m over a 0.45 m arm, of the opposite sign), before ``units``
       (``"rad"`` or ``"deg"``, the angles' unit after scaling) converts the angles to rad.
     - ``start``/``stop`` [s after the first sample] crop the record (:func:`crop`);
-      ``resample`` [s], a whole multiple of the sample interval, decimates it after an
-      anti-aliasing filter (:func:`resample`).
+      ``resample`` [s], a whole multiple of the sample interval, decimates it
+      (:func:`resample`: every q-th angle sample, the voltage's interval mean).
 
     Times must increase with relative step deviation from the median step at most
-    ``time_tolerance``. ``metadata`` records the source, format, delimiter, the file's
-    column of each signal, the time unit, scales, crop and resampling. Raises
-    :class:`DataError`.
+    ``time_tolerance`` (a coarse or jittery clock, e.g. float32 times, needs a larger one;
+    the samples are then taken as uniform at the mean step). ``max_rows`` (None: no bound)
+    bounds the samples read: a file with more is refused while it is read
+    (:func:`~sysid.tables.read_table`; an archive by its arrays' declared shapes), before
+    it fills memory. ``metadata`` records the
+    source, format, delimiter, the file's column of each signal, the time unit, scales, crop
+    and resampling. Raises :class:`DataError`.
     """
     path = Path(path)
     factors = _check_options(path, units=units, delimiter=delimiter, time_unit=time_unit,
@@ -226,7 +259,7 @@ def load_experiment(
         raise DataError(f"{path}: file not found", argument="path")
     metadata: dict[str, Any] = {"source": str(path), "format": suffix[1:]}
     if suffix in TEXT_SUFFIXES:
-        table = read_table(path, names, delimiter=delimiter)
+        table = read_table(path, names, delimiter=delimiter, max_rows=max_rows)
         signals, sources, labels = table.columns, table.sources, table.labels
         metadata["delimiter"] = table.delimiter
     else:
@@ -236,25 +269,33 @@ def load_experiment(
             raise DataError(f"{path}: {positional[0]} names column {names[positional[0]]}; "
                             "columns by position are for text files (name the array)",
                             argument="columns")
-        signals = (read_npz if suffix == ".npz" else read_mat)(path, names)
+        signals = (read_npz if suffix == ".npz" else read_mat)(path, names, max_rows=max_rows)
         kind = "array" if suffix == ".npz" else "variable"
         sources = dict(names)
         labels = {ours: f"{kind} {theirs!r}" for ours, theirs in names.items()}
     _check_count(path, len(signals["t"]))
-    signals["t"] = signals["t"] * TIME_UNITS[time_unit]
+    # in place: the arrays are the reader's own, and a long log's copies would double it
+    signals = {ours: np.array(values, dtype=float, copy=None) for ours, values in signals.items()}
+    if time_unit != "s":
+        signals["t"] *= TIME_UNITS[time_unit]
     for ours, factor in factors.items():
-        signals[ours] = signals[ours] * factor
+        signals[ours] *= factor
     if units == "deg":
-        signals["theta"] = np.deg2rad(signals["theta"])
-        signals["alpha"] = np.deg2rad(signals["alpha"])
+        np.deg2rad(signals["theta"], out=signals["theta"])
+        np.deg2rad(signals["alpha"], out=signals["alpha"])
+    for values in signals.values():
+        values.setflags(write=False)  # the record takes them as they are (no copy)
     dt = _check_time(signals["t"], path, labels["t"], time_tolerance)
     _check_interval(dt, path, labels["t"], time_unit)
     metadata.update({"units": dict(SIGNAL_UNITS), "file_units": units, "columns": sources,
                      "time_unit": time_unit, "scale": factors})
+    if time_tolerance != TIME_TOLERANCE:
+        metadata["time_tolerance"] = time_tolerance
     sidecar = read_sidecar(path)
     if sidecar is not None:
         metadata["sidecar"] = sidecar
     record = Experiment(**signals, dt=dt, metadata=metadata)
+    del signals
     return _window(record, start=start, stop=stop, resample_dt=resample)
 
 
@@ -341,21 +382,26 @@ def crop(record: Experiment, start: float | None = None, stop: float | None = No
 def resample(record: Experiment, dt: float) -> Experiment:
     """``record`` decimated to the sample interval ``dt`` [s], a whole multiple q of its own.
 
-    The measured angles are low-pass filtered (a zero-phase FIR of scipy's ``decimate``,
-    cut-off at the new Nyquist frequency) before every q-th sample is kept. The voltage is
-    held between samples (zero-order hold), so each new sample is the mean of the q it
-    replaces: the held input then has the same integral over every new interval as the
-    applied one, and no delay. (Filtering the voltage as well, as MATLAB's ``idresamp``
-    does, shifts a held input by half an old sample and rounds its steps; on a 1 ms PRBS
-    log decimated to 2 ms that biased Ks and Kt by up to 3 standard deviations.)
-    ``metadata["resample"]`` records it."""
-    import scipy.signal
-
+    The measured angles are subsampled: every q-th sample is kept, unfiltered. A grey-box
+    model predicts the angles' values at the sample times, and the subsampled angles are
+    exactly those values (noise and all; white noise stays white), so the fit stays
+    unbiased and its intervals cover. (An anti-aliasing filter, as in scipy's ``decimate``,
+    replaces each sample by a local average the model does not predict: on the shipped PRBS
+    log decimated 5× it biased Kt by 0.2 % and every 95 % interval excluded the truth.)
+    The voltage is held between samples (zero-order hold), so each new sample is the mean
+    of the q it replaces: the held input then has the same integral over every new
+    interval as the applied one, and no delay; an input held over whole new intervals (a
+    PRBS whose bits last a multiple of ``dt``) is kept exactly. (Filtering the voltage, as
+    MATLAB's ``idresamp`` does, shifts a held input by half an old sample and rounds its
+    steps; on a 1 ms PRBS log decimated to 2 ms that biased Ks and Kt by up to 3 standard
+    deviations.) ``metadata["resample"]`` records it. The whole-multiple test allows the
+    record's ``time_tolerance`` (a jittery clock's mean step)."""
     where = str(record.metadata.get("source", "record"))
     target = float(dt)
     factor = target / record.dt if math.isfinite(target) and target > 0 else math.nan
     q = round(factor) if math.isfinite(factor) else 0
-    if q < 1 or abs(factor - q) > 1e-6 * max(q, 1):
+    slack = max(1e-6, float(record.metadata.get("time_tolerance", 0.0)))
+    if q < 1 or abs(factor - q) > slack * max(q, 1):
         raise DataError(f"{where}: resample {dt!r} s must be a whole multiple of the sample "
                         f"interval {record.dt:g} s", argument="resample")
     if q == 1:
@@ -364,19 +410,16 @@ def resample(record: Experiment, dt: float) -> Experiment:
         raise DataError(f"{where}: resample {target:g} s leaves {record.n // q} samples; at "
                         f"least {MIN_SAMPLES} are needed", argument="resample")
     keep = np.arange(0, record.n, q)
-    order = 20 * q  # scipy's default for the FIR
-    filtered = {name: scipy.signal.decimate(np.asarray(getattr(record, name)), q, n=order,
-                                            ftype="fir", zero_phase=True)[:len(keep)]
-                for name in ("theta", "alpha")}
     u = np.asarray(record.u, dtype=float)
-    filtered["u"] = np.add.reduceat(u, keep) / np.diff(np.append(keep, record.n))
+    signals = {"u": np.add.reduceat(u, keep) / np.diff(np.append(keep, record.n)),
+               "theta": np.asarray(record.theta)[keep], "alpha": np.asarray(record.alpha)[keep]}
     metadata = {key: value[keep] if isinstance(value, np.ndarray) and value.shape == (record.n,)
                 else value for key, value in record.metadata.items()}
     metadata["resample"] = {"from_dt": record.dt, "to_dt": record.dt * q, "factor": q,
-                            "filter": f"angles: zero-phase FIR, order {order}; voltage: mean "
-                                      f"over each interval"}
+                            "filter": "angles: every q-th sample, unfiltered; voltage: mean "
+                                      "over each interval"}
     t = np.asarray(record.t)[keep]
-    return Experiment(t=t, **filtered, dt=float((t[-1] - t[0]) / (len(t) - 1)),
+    return Experiment(t=t, **signals, dt=float((t[-1] - t[0]) / (len(t) - 1)),
                       metadata=metadata)
 
 
@@ -442,7 +485,8 @@ def _check_count(path: Path, count: int) -> None:
 
 
 def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> float:
-    """The sample time dt [s] of increasing, uniformly spaced times ``t``."""
+    """The sample time dt [s] of increasing, uniformly spaced times ``t`` (one temporary of
+    t's size, for a long log)."""
     steps = np.diff(t)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
@@ -451,15 +495,37 @@ def _check_time(t: np.ndarray, path: Path, column: str, tolerance: float) -> flo
                         f"after the previous row's {float(t[k - 1])!r} s (times must increase)",
                         argument="path")
     median = float(np.median(steps))
-    deviation = np.abs(steps - median) / median
+    deviation = steps  # in place: |step - median| / median
+    deviation -= median
+    np.abs(deviation, out=deviation)
+    deviation /= median
     worst = int(np.argmax(deviation))
     if deviation[worst] > tolerance:
+        relative = float(deviation[worst])
+        if relative < JITTER:
+            hint = (f"a coarse or jittery clock (e.g. float32 times)? pass a larger time "
+                    f"tolerance, e.g. --time-tolerance {_round_up(relative):g} "
+                    "(time_tolerance=), to take the samples as uniform at the mean step")
+        else:
+            hint = ("samples missing or repeated? crop the log to a uniformly sampled part "
+                    "(--start/--stop or PATH@START:STOP; start=, stop=)")
         raise DataError(
             f"{path}: {column}: time is not uniformly sampled: the step from row "
-            f"{worst + 1} to row {worst + 2} is {float(steps[worst])!r} s against a median step "
-            f"of {median!r} s (relative deviation {deviation[worst]:.3g} > tolerance "
-            f"{tolerance:g}; resample the log, or pass a larger time_tolerance)", argument="path")
+            f"{worst + 1} to row {worst + 2} is {float(t[worst + 1] - t[worst])!r} s against "
+            f"a median step of {median!r} s (relative deviation {relative:.3g} > tolerance "
+            f"{tolerance:g}; {hint})", argument="path")
     return float((t[-1] - t[0]) / (len(t) - 1))
+
+
+JITTER = 0.25
+"""A time step that deviates from the median by less than this fraction is clock jitter or
+rounding (a larger ``time_tolerance`` accepts it); a larger one is a gap."""
+
+
+def _round_up(value: float) -> float:
+    """``value`` rounded up to two significant digits (0.0303 → 0.031)."""
+    scale = 10.0 ** (math.floor(math.log10(value)) - 1)
+    return math.ceil(value / scale * (1 - 1e-12)) * scale
 
 
 # --- writing ---------------------------------------------------------------------------------

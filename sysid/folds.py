@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.special
 
-from .data import crop
+from .data import MIN_SAMPLES, crop
 from .errors import ArgumentError
 
 MODEL_ERROR_LEVEL = 0.01
@@ -75,14 +75,24 @@ class Folds(NamedTuple):
                 f"intervals ({test}): {spread}")
 
 
-def check_folds(folds) -> None:
-    """Raise :class:`~sysid.ArgumentError` unless ``folds`` is a whole number ≥ 2."""
+def check_folds(folds, records=None, *, name: str = "folds") -> None:
+    """Raise :class:`~sysid.ArgumentError` (its message starting with ``name``, the keyword
+    or flag) unless ``folds`` is a whole number ≥ 2 and, for a single record among
+    ``records``, at most one fold per :data:`~sysid.data.MIN_SAMPLES` of its samples."""
     if not (isinstance(folds, int) and not isinstance(folds, bool) and folds >= 2):
-        raise ArgumentError(f"folds must be a whole number >= 2, got {folds!r}",
+        raise ArgumentError(f"{name} must be a whole number >= 2, got {folds!r}",
                             argument="folds")
+    if records is not None and len(records) == 1:
+        n = int(records[0].n)
+        most = n // MIN_SAMPLES
+        if folds > most:
+            raise ArgumentError(f"{name} {folds}: a record of {n} samples makes at most "
+                                f"{most} folds (of {MIN_SAMPLES} samples or more each)",
+                                argument="folds")
 
 
 def _pieces(records, folds: int) -> list[tuple[int, float, float]]:
+    check_folds(folds, records)
     if len(records) > 1:
         return [(i, 0.0, float(r.t[-1] - r.t[0] + r.dt)) for i, r in enumerate(records)]
     record = records[0]

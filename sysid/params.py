@@ -34,6 +34,8 @@ from jax.typing import ArrayLike
 
 from ._checks import concrete_reals, first_bad, parse_json
 from .errors import ParamsError as ParamsError
+from .errors import WorkLimitError
+from .limits import read_bounded
 
 LAWS = ("positive", "nonnegative", "efficiency", "real", "count")
 """The physical laws a field may obey: > 0; >= 0; in (0, 1]; any finite real; an integer
@@ -427,6 +429,10 @@ NAMED_SETS: dict[str, Params] = {
 files, springs 2/B/2) and ``thesis_vertical`` (the 2007 thesis's vertical link)."""
 
 
+MAX_BASE_DEPTH = 32
+"""Most parameter files a ``"base"`` chain may pass through."""
+
+
 def load_params(name_or_path: str | os.PathLike, *, ranges: bool = True) -> Params:
     """A named set (``"quanser2010"``, ``"thesis_vertical"``) or a flat JSON parameter file.
 
@@ -454,7 +460,10 @@ def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
         raise ParamsError(f"unknown parameter set {key!r} (named sets: "
                           f"{', '.join(NAMED_SETS)}; or give a .json file)", argument="params")
     try:
-        raw = path.read_bytes()
+        raw = read_bounded(path)
+    except WorkLimitError as err:
+        raise ParamsError(f"{key}: not a parameter file ({err.limit / 2**20:g} MiB read and "
+                          "more follows)", argument="params") from None
     except FileNotFoundError:
         raise ParamsError(f"{key}: parameter file not found", argument="params") from None
     except IsADirectoryError:
@@ -485,12 +494,17 @@ def read_params(name_or_path: str | os.PathLike, *, ranges: bool = True,
         if base_key not in NAMED_SETS:
             base_key = os.fspath(path.parent / base_key)
         chain = (*_chain, os.path.realpath(key))
+        if len(chain) > MAX_BASE_DEPTH:
+            raise ParamsError(f"{chain[0]}: its \"base\" chain is more than {MAX_BASE_DEPTH} "
+                              f"files deep (at {key})", argument="base_depth")
         if base_key not in NAMED_SETS and os.path.realpath(base_key) in chain:
             raise ParamsError(f"{key}: \"base\" {base_key!r} leads back to {key} (a cycle)",
                               argument="base")
         try:
             base, base_plant = read_params(base_key, ranges=False, _chain=chain)
         except ParamsError as err:
+            if err.argument == "base_depth":
+                raise
             raise ParamsError(f"{key}: base: {err}", argument="base") from None
         values = {**{k: v for k, v in base.to_dict().items() if v is not None}, **values}
         plant = base_plant if plant is None else plant

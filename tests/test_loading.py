@@ -1,5 +1,5 @@
 """Lab logs as recorded: delimiters, comment lines, columns by position, time units, scales,
-crop and anti-aliased resampling; the checks that catch a wrong time unit or a reversed
+crop and resampling; the checks that catch a wrong time unit or a reversed
 deflection before any fit; and the record of what the loader did."""
 
 import json
@@ -121,10 +121,10 @@ def test_crop_and_resample_are_applied_in_seconds_after_the_time_unit(tmp_path):
     assert record.n == 1500 and record.dt == pytest.approx(0.002)
     assert record.t[0] == 0.0
     kept = t[500:3500:2]
-    inner = slice(50, -50)  # away from the filter's edges
-    # the 3 Hz tone passes; the 400 Hz one, which would alias to 100 Hz, is filtered out
-    np.testing.assert_allclose(record.theta[inner], np.sin(2 * np.pi * 3.0 * kept)[inner],
-                               atol=2e-3)
+    # the angles are subsampled, unfiltered: the model predicts their values at the sample
+    # times, the 400 Hz tone included (aliased), and a filter's local average would bias it
+    np.testing.assert_allclose(record.theta, np.sin(2 * np.pi * 3.0 * kept)
+                               + 0.5 * np.sin(2 * np.pi * 400.0 * kept), atol=1e-6)
     # the held voltage is the mean over each new interval: its timing is kept exactly
     held = np.cos(2 * np.pi * 3.0 * t[500:3500])
     np.testing.assert_allclose(record.u, 0.5 * (held[0::2] + held[1::2]), atol=1e-6)  # 6 digits

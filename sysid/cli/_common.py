@@ -21,7 +21,7 @@ from .._checks import parse_json
 from ..errors import ArgumentError, OutputError, ParamsError, SysidError
 from ..params import read_params, validate
 from ..plants import PLANT_SPECS, get_plant
-from ..tables import read_table
+from ..tables import RowLimitError, read_table
 
 
 class CommandError(SysidError):
@@ -355,8 +355,14 @@ def add_log_arguments(command: argparse.ArgumentParser) -> None:
     command.add_argument("--stop", type=float, metavar="S",
                          help="crop: drop the samples from S seconds after each log's first")
     command.add_argument("--resample", type=float, metavar="DT",
-                         help="decimate to DT seconds (a whole multiple of the sample interval) "
-                         "after an anti-aliasing filter")
+                         help="decimate to DT seconds (a whole multiple of the sample interval): "
+                         "every q-th angle sample, the voltage's mean over each new interval")
+    command.add_argument("--time-tolerance", type=float, default=data.TIME_TOLERANCE,
+                         metavar="FRACTION",
+                         help="largest relative deviation of a time step from the median step "
+                         "(default %(default)g); a coarse or jittery clock, e.g. float32 "
+                         "times, needs more: the samples are then taken as uniform at the "
+                         "mean step")
 
 
 def _scales(items: list[str]) -> dict[str, float]:
@@ -384,6 +390,9 @@ def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
         raise CommandError(str(err)) from None
     scales = _scales(args.scale)
     records = []
+    # every sample costs at least MIN_STATES state samples of work: a longer log is refused
+    # while it is read, before it fills memory (the command checks the logs' total after)
+    budget = max_samples(args) / limits.MIN_STATES
     for text in texts:
         match = _WINDOW.match(text)
         path, window = (match.group(1), match.groups()[1:]) if match and not Path(
@@ -399,7 +408,12 @@ def read_logs(texts: list[str], args: argparse.Namespace, *, flag: str) -> list:
             record = data.load_experiment(
                 path, columns=columns, units=args.units, delimiter=args.delimiter,
                 time_unit=args.time_unit, scale=scales, start=bounds[0], stop=bounds[1],
-                resample=args.resample)
+                resample=args.resample, time_tolerance=args.time_tolerance,
+                max_rows=budget)
+        except RowLimitError as err:
+            raise CommandError(f"{err}: at {limits.MIN_STATES} states per sample the log is "
+                               f"past the work ceiling of {max_samples(args):.3g} state samples "
+                               "(raise it with --max-samples)") from None
         except data.DataError as err:
             raise CommandError(str(err)) from None
         records.append(record)
@@ -500,7 +514,10 @@ def read_voltage_csv(name: str, n: int) -> np.ndarray:
     if not name:
         raise CommandError(f"{where}: no file name after 'file:' (expected file:PATH.csv)")
     try:
-        u = read_table(name, {"u": "u"}).columns["u"]
+        u = read_table(name, {"u": "u"}, max_rows=n).columns["u"]
+    except RowLimitError:
+        raise CommandError(f"{where}: has more than {n} data rows in column 'u', but "
+                           f"round(duration/dt) = {n} are needed") from None
     except data.DataError as err:
         raise CommandError(f"--input: {err}") from None
     if len(u) != n:
@@ -513,8 +530,10 @@ def read_json_object(path: str, flag: str) -> dict:
     """The JSON object in the file ``path`` given with ``flag``; a :class:`CommandError`
     naming both where it cannot be read, is not UTF-8, not JSON or not an object."""
     try:
-        with open(path, encoding="utf-8") as handle:
-            text = handle.read(1 << 24)
+        text = limits.read_bounded(path).decode("utf-8")
+    except limits.WorkLimitError as err:
+        raise CommandError(f"{flag} {path}: not a JSON file ({err.limit / 2**20:g} MiB read "
+                           "and more follows)") from None
     except OSError as err:
         raise CommandError(f"{flag} {path}: cannot read it ({err.strerror})") from None
     except UnicodeDecodeError:

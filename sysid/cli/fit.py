@@ -15,6 +15,7 @@ import sysid
 
 from .. import data, fit_checks
 from ..covariance import CI_METHODS
+from ..folds import check_folds, fold_pieces
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -120,6 +121,16 @@ def run(args: argparse.Namespace) -> int:
                                  plant=plant, max_samples=max_samples(args))
     except sysid.SysidError as err:
         raise CommandError(str(err)) from None
+    if args.folds is not None:  # each fold long enough, named by the flag, before any work
+        try:
+            check_folds(args.folds, records, name="--folds")
+            fit_checks.check_records(fold_pieces(records, args.folds), params, free=free,
+                                     segment_duration=args.segment, plant=plant,
+                                     max_samples=max_samples(args))
+        except sysid.SysidError as err:
+            message = str(err)
+            raise CommandError(message if message.startswith("--folds") else
+                               f"--folds {args.folds}: the {args.folds} folds: {message}") from None
     warn_reversed_deflections([*records, *checks], [*args.data, *args.validate], params)
     print(f"fitting {', '.join(free)} to {len(records)} record(s), {samples} samples "
           f"({args.method}) ...", flush=True)

@@ -36,7 +36,9 @@ def get_plant(plant: str | Plant | None = None) -> Plant:
         if text == "flexjoint":
             return FLEXJOINT
         head, _, count = text.partition(":")
-        if head == "flexlink" and count.isdigit() and 1 <= int(count) <= MAX_MODES:
+        # ASCII digits only: str.isdigit accepts '²', which int() refuses
+        if head == "flexlink" and count.isascii() and count.isdigit() and (
+                1 <= int(count) <= MAX_MODES):
             return FlexLink(modes=int(count))
     raise ArgumentError(f"unknown plant {plant!r} (known: {', '.join(PLANT_SPECS)}, or a "
                         "sysid.plants.Plant)", argument="plant")
