@@ -59,6 +59,26 @@ def plot_trajectory(traj: Trajectory, path: str | os.PathLike, *, title: str | N
     fig.savefig(path, format="png", dpi=dpi)
 
 
+PLOT_BINS = 4000
+"""A line of more than twice this many points is drawn as its min/max envelope over this
+many bins (a figure is some 500 pixels wide: it looks the same, and a 1e7-sample log costs
+kilobytes to draw instead of gigabytes)."""
+
+
+def _envelope(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` as drawn: unchanged up to 2·:data:`PLOT_BINS` points, else each bin's
+    minimum and maximum at its first time."""
+    if len(y) <= 2 * PLOT_BINS:
+        return t, y
+    starts = np.linspace(0, len(y), PLOT_BINS, endpoint=False).astype(int)
+    low, high = np.minimum.reduceat(y, starts), np.maximum.reduceat(y, starts)
+    return np.repeat(t[starts], 2), np.column_stack([low, high]).ravel()
+
+
+def _line(ax, t, y, *args, **kwargs):
+    ax.plot(*_envelope(t, np.asarray(y)), *args, **kwargs)
+
+
 def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None,
              dpi: int = 100, label: str = "fitted", held_out: int = 0,
              also: tuple[str, list] | None = None) -> None:
@@ -79,23 +99,23 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
         x = np.asarray(x)
         theta, alpha = np.degrees(np.asarray(record.theta)), np.degrees(np.asarray(record.alpha))
         ax_theta, ax_alpha, ax_res = axes[:, k]
-        ax_theta.plot(t, theta, color="0.6", label="measured")
-        ax_theta.plot(t, np.degrees(x[:, 0]), "--", label=label)
+        _line(ax_theta, t, theta, color="0.6", label="measured")
+        _line(ax_theta, t, np.degrees(x[:, 0]), "--", label=label)
         ax_theta.set_ylabel("hub θ [deg]")
         ax_theta.legend(loc="best")
-        ax_alpha.plot(t, alpha, color="0.6", label="measured")
-        ax_alpha.plot(t, np.degrees(x[:, 1]), "--", color="tab:red", label=label)
+        _line(ax_alpha, t, alpha, color="0.6", label="measured")
+        _line(ax_alpha, t, np.degrees(x[:, 1]), "--", color="tab:red", label=label)
         ax_alpha.set_ylabel("deflection α [deg]")
-        ax_res.plot(t, theta - np.degrees(x[:, 0]), label="θ residual")
-        ax_res.plot(t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
+        _line(ax_res, t, theta - np.degrees(x[:, 0]), label="θ residual")
+        _line(ax_res, t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
         if also is not None:
             other_label, others = also
             other = np.asarray(others[k])
-            ax_theta.plot(t, np.degrees(other[:, 0]), ":", color="k", label=other_label)
-            ax_alpha.plot(t, np.degrees(other[:, 1]), ":", color="k", label=other_label)
-            ax_res.plot(t, theta - np.degrees(other[:, 0]), ":", color="tab:blue",
+            _line(ax_theta, t, np.degrees(other[:, 0]), ":", color="k", label=other_label)
+            _line(ax_alpha, t, np.degrees(other[:, 1]), ":", color="k", label=other_label)
+            _line(ax_res, t, theta - np.degrees(other[:, 0]), ":", color="tab:blue",
                         label=f"θ residual, {other_label}")
-            ax_res.plot(t, alpha - np.degrees(other[:, 1]), ":", color="tab:red",
+            _line(ax_res, t, alpha - np.degrees(other[:, 1]), ":", color="tab:red",
                         label=f"α residual, {other_label}")
             ax_theta.legend(loc="best")
             ax_alpha.legend(loc="best")
