@@ -86,25 +86,37 @@ class DeflectionSign(NamedTuple):
     reversed: bool
 
 
-def _hub_held_response(theta: np.ndarray, omegas: np.ndarray, dt: float) -> np.ndarray:
+HUB_HELD_BLOCK = 1 << 15
+"""Samples :func:`_hub_held_blocks` filters at a time (its memory: 13 filters × this)."""
+
+
+def _hub_held_blocks(theta: np.ndarray, omegas: np.ndarray, dt: float):
     """−s²/(s² + 0.2ω s + ω²) applied to ``theta`` (N,) sampled every ``dt`` [s], for each ω
-    of ``omegas`` (K,) [rad/s]: (K, N), by the bilinear (Tustin) transform from rest. The
-    recursion runs once over the samples for all K filters (numpy; scipy.signal, which
-    would do the same, costs a second to import). A loop over time, but over all K at each
-    step: 8.5 ms for 5000 samples × 13 filters, and 1.7 s for 10⁶ samples, as long as
-    scipy.linalg's banded solve, one filter at a time, takes (measured 2026-12-16)."""
+    of ``omegas`` (K,) [rad/s], by the bilinear (Tustin) transform from rest: yields the
+    response in (K, ≤ :data:`HUB_HELD_BLOCK`) blocks, in order, so that a long record costs
+    K blocks of memory, not K records. The recursion runs once over the samples for all K
+    filters (numpy; scipy.signal, which would do the same, costs a second to import). A loop
+    over time, but over all K at each step: 8.5 ms for 5000 samples × 13 filters, and 1.7 s
+    for 10⁶ samples, as long as scipy.linalg's banded solve, one filter at a time, takes
+    (measured 2026-12-16)."""
     k2 = (2.0 / dt) ** 2
     c = 0.2 * omegas * 2.0 / dt
     d0 = k2 + c + omegas**2
     d1, d2 = (2 * omegas**2 - 2 * k2) / d0, (k2 - c + omegas**2) / d0
-    driven = np.convolve(theta, [-k2, 2 * k2, -k2])[:theta.size][None, :] / d0[:, None]
-    out = np.empty((omegas.size, theta.size))
     previous, before = np.zeros(omegas.size), np.zeros(omegas.size)
-    for k in range(theta.size):
-        current = driven[:, k] - d1 * previous - d2 * before
-        out[:, k] = current
-        previous, before = current, previous
-    return out
+    history = np.zeros(2)  # θ before the block (from rest)
+    for begin in range(0, theta.size, HUB_HELD_BLOCK):
+        piece = np.concatenate([history, theta[begin:begin + HUB_HELD_BLOCK]])
+        history = piece[-2:]
+        # -k2 θ_k + 2 k2 θ_{k-1} - k2 θ_{k-2}: np.convolve(θ, [-k2, 2k2, -k2]) block by block
+        driven = (-k2 * piece[2:] + 2 * k2 * piece[1:-1] - k2 * piece[:-2])[None, :] \
+            / d0[:, None]
+        out = np.empty_like(driven)
+        for k in range(driven.shape[1]):
+            current = driven[:, k] - d1 * previous - d2 * before
+            out[:, k] = current
+            previous, before = current, previous
+        yield out
 
 
 def deflection_sign(record: Any, params: Params) -> DeflectionSign:
@@ -128,12 +140,22 @@ def deflection_sign(record: Any, params: Params) -> DeflectionSign:
     centred = alpha - alpha.mean()
     omegas = hub_held * np.geomspace(0.5, 2.0, 13)
     omegas = omegas[omegas < 0.5 * nyquist]
-    responses = _hub_held_response(theta - theta[0], omegas, dt)
-    for omega, predicted in zip(omegas, responses, strict=True):
-        spread = float(np.std(predicted) * np.std(centred))
+    # each filter's response, streamed: its sum, sum of squares and product with α
+    sums, squares, products = (np.zeros(omegas.size) for _ in range(3))
+    begin = 0
+    for block in _hub_held_blocks(theta - theta[0], omegas, dt):
+        part = centred[begin:begin + block.shape[1]]
+        begin += block.shape[1]
+        sums += block.sum(axis=1)
+        squares += np.einsum("kn,kn->k", block, block)
+        products += block @ part
+    n = theta.size
+    for omega, total, square, product in zip(omegas, sums, squares, products, strict=True):
+        mean = total / n
+        spread = math.sqrt(max(square / n - mean**2, 0.0)) * float(np.std(centred))
         if spread <= 0:
             continue
-        correlation = float(np.mean(centred * (predicted - predicted.mean())) / spread)
+        correlation = float(product / n / spread)  # Σ α̃ (p − p̄) = Σ α̃ p: α̃ is centred
         if abs(correlation) > abs(best[0]):
             best = (correlation, omega / (2 * math.pi))
     return DeflectionSign(best[0], best[1], best[0] <= REVERSED_CORRELATION)
