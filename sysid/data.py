@@ -234,9 +234,9 @@ def load_experiment(
     the samples are then taken as uniform at the mean step). ``max_rows`` (None: no bound)
     bounds the samples read: a file with more is refused while it is read
     (:func:`~sysid.tables.read_table`; an archive by its arrays' declared shapes), before
-    it fills memory. ``metadata`` records the
-    source, format, delimiter, the file's column of each signal, the time unit, scales, crop
-    and resampling. Raises :class:`DataError`.
+    it fills memory. ``metadata`` records the source, format, delimiter, the file's column
+    of each signal, the time unit (and a non-default time tolerance), scales, crop and
+    resampling. Raises :class:`DataError`.
     """
     path = Path(path)
     factors = _check_options(path, units=units, delimiter=delimiter, time_unit=time_unit,
