@@ -1,8 +1,10 @@
 """What to check of a fit before it starts and after it ends.
 
-Before: :func:`check_records` refuses records too short for the unknowns, and a Jacobian past
-the work ceiling; :func:`deflection_sign` tells whether a record's deflection has the plant's
-sign convention. After: :func:`suspect_reasons` lists why a converged fit should not be
+Before: :func:`check_free` refuses free parameters, methods, ties and bounds that cannot be
+fitted, and puts a field freed while 0 at its schema start; :func:`check_records` refuses
+records too short for the unknowns, and a Jacobian past the work ceiling;
+:func:`deflection_sign` tells whether a record's deflection has the plant's sign
+convention. After: :func:`suspect_reasons` lists why a converged fit should not be
 trusted; :func:`~sysid.fit` turns a non-empty list into ``verdict="suspect"``.
 """
 
@@ -14,11 +16,15 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from .bootstrap import BOOTSTRAP_SAMPLES
+from .covariance import CI_METHODS
 from .errors import ArgumentError
+from .folds import check_folds, fold_pieces
 from .limits import MAX_STATE_SAMPLES, check_work
 from .model import modes
-from .params import Params, out_of_range
+from .params import FREE_STARTS, PARAM_NAMES, PARAM_UNITS, Params, out_of_range
 from .plants import Plant, get_plant
+from .starts import DEFAULT_STARTS
 
 if TYPE_CHECKING:
     from .identify import FitResult
@@ -37,6 +43,158 @@ estimated states)."""
 
 MIN_PERIODS = 2.0
 """A record spanning fewer periods of the fitted model's arm mode makes the result suspect."""
+
+
+class FitSetup(NamedTuple):
+    """What :func:`check_free` settled: the start (ties applied, fields freed while 0 at
+    their schema start), the ties as sorted (follower, leader) pairs, and the schema starts
+    used ``{name: value}`` (SI)."""
+
+    start: Params
+    ties: tuple[tuple[str, str], ...]
+    schema_starts: dict[str, float]
+
+
+def check_free(init: Params, free: Sequence[str], *, plant: Plant, method: str = "zoh",
+               bounds=None, ties=None) -> FitSetup:
+    """Refuse, before any work, a fit that cannot run, each with one line naming the fix
+    (:class:`~sysid.ArgumentError`): an unknown or repeated free parameter, one the plant
+    does not read, one that acts only in the nonlinear model with ``method="zoh"``, ties
+    that do not follow a free parameter, bounds that exclude the start. A free field that
+    starts at 0 on a scale that cannot leave 0 (log, or linear and nonnegative) starts at
+    its documented :data:`~sysid.params.FREE_STARTS` value instead (or, without one, is
+    refused naming ``--set NAME=…``)."""
+    from .fit_problem import _coordinates
+
+    free = tuple(free)
+    unknown = sorted(set(free) - set(PARAM_NAMES))
+    if unknown:
+        raise ArgumentError(f"free: unknown parameter {unknown[0]!r}", argument="free")
+    if len(set(free)) != len(free):
+        raise ArgumentError("free: a parameter is named twice", argument="free")
+    unused = [name for name in free if name not in plant.param_names]
+    if unused:
+        raise ArgumentError(f"free: plant {plant.spec} does not use parameter {unused[0]!r} "
+                            f"(it reads {', '.join(plant.param_names)})", argument="free")
+    nonlinear_only = [name for name in free if name in plant.nonlinear_parameters]
+    if nonlinear_only and method != "ode":
+        raise ArgumentError(f"free: {nonlinear_only[0]!r} acts only in the nonlinear model; "
+                            "fit it with the nonlinear method (method='ode', --method ode)",
+                            argument="free")
+    pairs = _check_ties(ties, free, plant)
+    start = init
+    if pairs:
+        start = start.replace(**{follower: getattr(start, leader) for follower, leader in pairs})
+    used = {}
+    for name in free:
+        value = getattr(start, name)
+        if value is not None and name in FREE_STARTS and np.ndim(value) == 0 \
+                and float(value) == 0:
+            used[name] = FREE_STARTS[name]
+    if used:
+        start = start.replace(**used)
+    try:
+        _coordinates(free, start, bounds)
+    except ValueError as err:
+        text = str(err)
+        if "must start positive" in text:
+            name = text.split("'")[1]
+            text += (f" (give a start, e.g. --set {name}=VALUE in {PARAM_UNITS[name]}; "
+                     "sysid.params.FREE_STARTS has none for it)")
+        raise ArgumentError(text, argument="free") from None
+    return FitSetup(start, pairs, used)
+
+
+def _check_ties(ties, free: tuple[str, ...], plant: Plant) -> tuple[tuple[str, str], ...]:
+    """``ties`` as sorted (follower, leader) pairs, each leader free and each follower a
+    parameter of the plant that is neither free nor itself a leader; else ArgumentError."""
+    pairs = tuple(sorted(dict(ties or {}).items()))
+    leaders = {leader for _, leader in pairs}
+    for follower, leader in pairs:
+        where = f"ties: {follower}={leader}"
+        for name in (follower, leader):
+            if name not in plant.param_names:
+                raise ArgumentError(f"{where}: plant {plant.spec} has no parameter {name!r}",
+                                    argument="ties")
+        if leader not in free:
+            raise ArgumentError(f"{where}: {leader!r} is not free (a tie follows a free "
+                                "parameter; to fix both, set them)", argument="ties")
+        if follower in free or follower in leaders:
+            raise ArgumentError(f"{where}: {follower!r} is free or leads another tie; it can "
+                                "only follow", argument="ties")
+    return pairs
+
+
+def check_fit(experiments: Any, init: Params, *, free: Sequence[str] = ("Ks", "Jl", "Km", "Kt"),
+              bounds=None, ties=None, method: str = "zoh", plant: str | Plant | None = None,
+              estimate_x0: bool = True, segment_duration: float | None = None,
+              continuity_weight: float = 100.0, max_samples: float = MAX_STATE_SAMPLES,
+              ci: str = "auto", folds: int | None = None,
+              bootstrap_samples: int = BOOTSTRAP_SAMPLES, criterion: str = "oe",
+              starts: int = DEFAULT_STARTS) -> FitSetup:
+    """Every check :func:`sysid.fit` makes before any work, with the same arguments (those of the
+    work itself are ignored): raises :class:`~sysid.ArgumentError` with one line naming the
+    fix, else returns the :class:`~sysid.fit_checks.FitSetup` (the start with its schema
+    starts, the ties). :func:`sysid.select` runs it on every candidate before the first
+    fit."""
+    plant = get_plant(plant)
+    if ci not in CI_METHODS:
+        raise ArgumentError(f"ci must be one of {CI_METHODS}, got {ci!r}", argument="ci")
+    if ci == "bootstrap" and not (isinstance(bootstrap_samples, int)
+                                  and 2 <= bootstrap_samples <= 100_000):
+        raise ArgumentError(f"bootstrap_samples must be a whole number in 2 … 100000, got "
+                            f"{bootstrap_samples!r}", argument="bootstrap_samples")
+    if isinstance(starts, bool) or not isinstance(starts, int | np.integer) or not (
+            1 <= starts <= MAX_STARTS):
+        raise ArgumentError(f"starts must be a whole number in 1 … {MAX_STARTS}, got "
+                            f"{starts!r} (1 fits from the given start alone)",
+                            argument="starts")
+    if method not in ("zoh", "ode"):
+        raise ArgumentError(f"method must be 'zoh' or 'ode', got {method!r}",
+                            argument="method")
+    if folds is not None:
+        check_folds(folds)
+    if criterion not in CRITERIA:
+        raise ArgumentError(f"criterion must be one of {CRITERIA}, got {criterion!r}",
+                            argument="criterion")
+    if criterion == "pem":
+        for name, bad, why in (("segment_duration", segment_duration is not None,
+                                "the predictor is stable, so a record needs no segments"),
+                               ("ci", ci == "bootstrap", "the bootstrap refits by output "
+                                "error; use ci='white', 'hac' or 'auto'"),
+                               ("folds", folds is not None, "fold checks refit by output "
+                                "error")):
+            if bad:
+                raise ArgumentError(f"criterion='pem': {why}", argument=name)
+    plant.check_params(init, source="fit: init")
+    records = _as_list(experiments)
+    if segment_duration is not None and not segment_duration > 0:
+        raise ArgumentError(f"segment_duration must be positive, got {segment_duration}",
+                            argument="segment_duration")
+    if not continuity_weight >= 0:
+        raise ArgumentError(f"continuity_weight must be >= 0, got {continuity_weight}",
+                            argument="continuity_weight")
+    setup = check_free(init, free, plant=plant, method=method, bounds=bounds, ties=ties)
+    free = tuple(free)
+    if not free and not estimate_x0:
+        raise ArgumentError("nothing to fit: no free parameter and estimate_x0=False",
+                            argument="free")
+    check_records(records, setup.start, free=free, segment_duration=segment_duration,
+                  estimate_x0=estimate_x0, max_samples=max_samples, plant=plant)
+    if folds is not None:  # each fold must be long enough for the unknowns, before any work
+        check_records(fold_pieces(records, folds), setup.start, free=free,
+                      segment_duration=segment_duration, estimate_x0=estimate_x0,
+                      max_samples=max_samples, plant=plant)
+    return setup
+
+
+MAX_STARTS = 1000
+"""The most starts :func:`fit` screens."""
+
+
+CRITERIA = ("oe", "pem")
+"""What :func:`sysid.fit` minimises: the output (simulation) error, or the one-step
+prediction error of the predictor in innovations form (the prediction-error method)."""
 
 
 def check_records(experiments: Any, init: Params, *, free: Sequence[str],
@@ -188,6 +346,7 @@ def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
             reasons.append(f"record {i + 1} spans {periods:.2g} periods of the fitted "
                            f"{frequency:.3g} Hz arm mode, fewer than {MIN_PERIODS:g}: it cannot "
                            "separate stiffness from inertia")
+    reasons.extend(get_plant(plant).consistency(result.params, free=result.free))
     ranges = out_of_range(result.params)
     for name in result.free:
         if name in ranges:

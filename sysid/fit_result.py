@@ -76,7 +76,11 @@ class FitResult(NamedTuple):
     ``prediction_fit_percent``, each record's channels' FIT of the one-step prediction; its
     ``whiteness`` (and the ``ci="auto"`` choice) then tests the innovations, which are white
     when the model and its noise model are right, while ``fit_percent`` stays the free-run
-    simulation's. The free run of a closed-loop record drifts with the disturbances the
+    simulation's. ``start_spread`` (a :class:`~sysid.starts.StartSpread`; None with
+    ``starts=1``) holds each screened start's estimates and loss; starts that reach
+    different optima with similar losses make the result suspect. ``schema_starts`` names
+    the fields freed while 0 and the :data:`~sysid.params.FREE_STARTS` value each started
+    from. The free run of a closed-loop record drifts with the disturbances the
     loop rejected, whatever the parameters, so a prediction-error fit is judged (its retry
     and the FIT check of the verdict) on the one-step FIT, as MATLAB's ``pem`` reports it.
     """
@@ -110,6 +114,8 @@ class FitResult(NamedTuple):
     predictor_gain: Any = None  # pem: the innovations gain L (n, m)
     innovation_std: list[dict[str, float]] = []  # pem: each record's channels' rms [rad]
     prediction_fit_percent: list[dict[str, float]] = []  # pem: one-step FIT per record
+    start_spread: Any = None  # a sysid.starts.StartSpread when fit(starts=N > 1) screened
+    schema_starts: dict[str, float] = {}  # fields freed while 0, started at FREE_STARTS
 
     @property
     def criterion_fit_percent(self) -> list[dict[str, float]]:
@@ -162,6 +168,8 @@ class FitResult(NamedTuple):
                                         for c in self.prediction_fit_percent[0]}
                                        if self.prediction_fit_percent else None),
             "prediction_fit_percent_per_record": self.prediction_fit_percent or None,
+            "starts": None if self.start_spread is None else self.start_spread.to_dict(),
+            "schema_starts": dict(self.schema_starts) or None,
         }
 
 

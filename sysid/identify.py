@@ -32,10 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .bootstrap import BOOTSTRAP_SAMPLES, apply_bootstrap, bootstrap_draws
-from .covariance import CI_METHODS
 from .errors import ArgumentError, ParamsError
 from .errors import FitError as FitError
-from .fit_checks import SUSPECT_FIT_PERCENT, check_records, suspect_reasons
+from .fit_checks import CRITERIA as CRITERIA
+from .fit_checks import MAX_STARTS as MAX_STARTS
+from .fit_checks import SUSPECT_FIT_PERCENT, check_fit, suspect_reasons
 from .fit_problem import (
     _coordinates,
     _Objective,
@@ -47,12 +48,13 @@ from .fit_problem import (
 from .fit_result import FitResult as FitResult
 from .fit_result import Identifiability as Identifiability
 from .fit_result import _summarise
-from .folds import check_folds, fold_check, fold_pieces
+from .folds import fold_check
 from .limits import MAX_STATE_SAMPLES
 from .model import COULOMB_SMOOTHING
-from .params import PARAM_NAMES, Params
+from .params import Params
 from .plants import Plant, get_plant
 from .progress import Progress
+from .starts import DEFAULT_STARTS, screen_starts
 from .zoh import discretize
 
 DEFAULT_FREE = ("Ks", "Jl", "Km", "Kt")
@@ -99,6 +101,7 @@ def fit(
     bootstrap_samples: int = BOOTSTRAP_SAMPLES,
     seed: int = 0,
     criterion: str = "oe",
+    starts: int = DEFAULT_STARTS,
 ) -> FitResult:
     """Fit the ``free`` parameters of ``init`` to one record or a list of records.
 
@@ -175,61 +178,32 @@ def fit(
       the starting model's linearisation and every step keeps the poles of Ad − L C (at
       rest) inside the unit circle; ``result.predictor_gain`` holds it.
 
-    Before any work, :func:`check_records` refuses records too short for the unknowns.
+    - ``starts`` (default :data:`~sysid.starts.DEFAULT_STARTS`): before its own descent the
+      fit screens that many starts at once with :func:`sysid.fit_batch` on the longest
+      record (:mod:`sysid.starts`: the given one, one from the data's mode frequency,
+      seeded ones within ×1/2 … ×2, ``seed`` seeding them), goes on from the best (the
+      given start unless another's loss is more than 1 % lower), and turns the verdict
+      suspect when starts reach optima apart beyond their intervals with losses within
+      1 %; ``result.start_spread`` holds them. 1 turns it off; ties, segments and
+      ``criterion="pem"`` are not screened (the spread says so).
+
+    Before any work, :func:`~sysid.fit_checks.check_fit` makes every check (free
+    parameters, method, ties, bounds, the options, and :func:`check_records`: records too
+    short for the unknowns); a
+    field freed while 0 starts from its :data:`~sysid.params.FREE_STARTS` value
+    (``result.schema_starts``).
 
     Stops when the relative decrease of the loss and the step are below ``tolerance``.
     Raises :class:`FitError` if the start cannot be simulated or the fit diverges.
     """
     plant = get_plant(plant)
-    if ci not in CI_METHODS:
-        raise ArgumentError(f"ci must be one of {CI_METHODS}, got {ci!r}", argument="ci")
-    if ci == "bootstrap" and not (isinstance(bootstrap_samples, int)
-                                  and 2 <= bootstrap_samples <= 100_000):
-        raise ArgumentError(f"bootstrap_samples must be a whole number in 2 … 100000, got "
-                            f"{bootstrap_samples!r}", argument="bootstrap_samples")
-    if folds is not None:
-        check_folds(folds)
-    if criterion not in CRITERIA:
-        raise ArgumentError(f"criterion must be one of {CRITERIA}, got {criterion!r}",
-                            argument="criterion")
-    if criterion == "pem":
-        for name, bad, why in (("segment_duration", segment_duration is not None,
-                                "the predictor is stable, so a record needs no segments"),
-                               ("ci", ci == "bootstrap", "the bootstrap refits by output "
-                                "error; use ci='white', 'hac' or 'auto'"),
-                               ("folds", folds is not None, "fold checks refit by output "
-                                "error")):
-            if bad:
-                raise ArgumentError(f"criterion='pem': {why}", argument=name)
-    plant.check_params(init, source="fit: init")
     records = _records(experiments)
-    free = tuple(free)
-    unknown = sorted(set(free) - set(PARAM_NAMES))
-    if unknown:
-        raise ValueError(f"free: unknown parameter {unknown[0]!r}")
-    if len(set(free)) != len(free):
-        raise ValueError("free: a parameter is named twice")
-    unused = [name for name in free if name not in plant.param_names]
-    if unused:
-        raise ValueError(f"free: plant {plant.spec} does not use parameter {unused[0]!r} "
-                         f"(it reads {', '.join(plant.param_names)})")
-    nonlinear_only = [name for name in free if name in plant.nonlinear_parameters]
-    if nonlinear_only and method != "ode":
-        raise ValueError(f"free: {nonlinear_only[0]!r} acts only in the nonlinear model; fit it "
-                         "with the nonlinear method (method='ode', --method ode)")
-    if segment_duration is not None and not segment_duration > 0:
-        raise ValueError(f"segment_duration must be positive, got {segment_duration}")
-    if not continuity_weight >= 0:
-        raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
-    ties = _check_ties(ties, free, plant)
-    if ties:
-        init = init.replace(**{follower: getattr(init, leader) for follower, leader in ties})
-    check_records(records, init, free=free, segment_duration=segment_duration,
-                  estimate_x0=estimate_x0, max_samples=max_samples, plant=plant)
-    if folds is not None:  # each fold must be long enough for the unknowns, before any work
-        check_records(fold_pieces(records, folds), init, free=free,
-                      segment_duration=segment_duration, estimate_x0=estimate_x0,
-                      max_samples=max_samples, plant=plant)
+    setup = check_fit(records, init, free=free, bounds=bounds, ties=ties, method=method,
+                      plant=plant, estimate_x0=estimate_x0, segment_duration=segment_duration,
+                      continuity_weight=continuity_weight, max_samples=max_samples, ci=ci,
+                      folds=folds, bootstrap_samples=bootstrap_samples, criterion=criterion,
+                      starts=starts)
+    free, init, ties = tuple(free), setup.start, setup.ties
     origin = init
     groups = [group for group in plant.higher_mode_parameters if group[0] in free]
     if mode_search and groups:
@@ -239,9 +213,14 @@ def fit(
             continuity_weight=continuity_weight, coulomb_smoothing=coulomb_smoothing,
             max_iterations=max_iterations, tolerance=tolerance, progress=progress, ties=ties)
         warm_start_steps = 0  # the search's LM fits are the warm start
+    spread = None
+    if starts > 1:
+        spread, init = screen_starts(
+            records, init, free, count=starts, seed=seed, plant=plant, method=method,
+            bounds=bounds, ties=ties, segment_duration=segment_duration,
+            criterion=criterion, estimate_x0=estimate_x0, coulomb_smoothing=coulomb_smoothing,
+            max_iterations=max_iterations, tolerance=tolerance, max_samples=max_samples)
     coordinates = _coordinates(free, init, bounds)
-    if not free and not estimate_x0:
-        raise ValueError("nothing to fit: no free parameter and estimate_x0=False")
     segs = [_segment(r, segment_duration, plant, init) for r in records]
     gain0 = None
     if criterion == "pem":
@@ -316,7 +295,10 @@ def fit(
         result = apply_bootstrap(result, draws, coordinates, lengths)
     reasons = suspect_reasons(result, origin, records, min_fit_percent=min_fit_percent,
                               plant=plant)
-    result = result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons)
+    if spread is not None:
+        reasons = (*reasons, *spread.reasons())
+    result = result._replace(verdict="suspect" if reasons else "ok", suspect_reasons=reasons,
+                             start_spread=spread, schema_starts=dict(setup.schema_starts))
     if folds is None:
         return result
 
@@ -327,7 +309,7 @@ def fit(
                    warm_start_steps=0, max_iterations=max_iterations, tolerance=tolerance,
                    identifiability_tolerance=identifiability_tolerance,
                    min_fit_percent=min_fit_percent, max_samples=max_samples, plant=plant,
-                   mode_search=None, ci=ci)
+                   mode_search=None, ci=ci, starts=1)
 
     def score(pieces, params):
         from .scoring import compare  # scoring fits the initial states with fit
@@ -337,26 +319,6 @@ def fit(
 
     return result._replace(folds=fold_check(records, result, folds=folds, refit=refit,
                                             compare=score))
-
-
-def _check_ties(ties: Mapping[str, str] | None, free: tuple[str, ...], plant: Plant
-                ) -> tuple[tuple[str, str], ...]:
-    """``ties`` as sorted (follower, leader) pairs, each leader free and each follower a
-    parameter of the plant that is neither free nor itself a leader; else ValueError."""
-    pairs = tuple(sorted(dict(ties or {}).items()))
-    leaders = {leader for _, leader in pairs}
-    for follower, leader in pairs:
-        where = f"ties: {follower}={leader}"
-        for name in (follower, leader):
-            if name not in plant.param_names:
-                raise ValueError(f"{where}: plant {plant.spec} has no parameter {name!r}")
-        if leader not in free:
-            raise ValueError(f"{where}: {leader!r} is not free (a tie follows a free "
-                             "parameter; to fix both, set them)")
-        if follower in free or follower in leaders:
-            raise ValueError(f"{where}: {follower!r} is free or leads another tie; it can "
-                             "only follow")
-    return pairs
 
 
 def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
@@ -393,11 +355,6 @@ def _objective(init, segs, coordinates, *, free, plant, method, estimate_x0,
     if criterion == "pem":
         z0.append(np.asarray(gain0, dtype=float).ravel())
     return objective, put(np.concatenate(z0))
-
-
-CRITERIA = ("oe", "pem")
-"""What :func:`fit` minimises: the output (simulation) error, or the one-step prediction
-error of the predictor in innovations form (the prediction-error method)."""
 
 
 def _starting_predictor_gain(init: Params, segs, plant: Plant) -> np.ndarray:

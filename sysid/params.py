@@ -41,17 +41,18 @@ LAWS = ("positive", "nonnegative", "efficiency", "real", "count")
 
 
 def _param(unit: str, meaning: str, *, law: str, low: float, high: float, scale: str,
-           typical: float = 1.0, **default):
+           typical: float = 1.0, free_start: float | None = None, **default):
     """A :class:`Params` field: its unit, meaning, ``law`` (one of :data:`LAWS`), physical
     range [``low``, ``high``], the ``scale`` a fit moves it on (``"log"``, ``"linear"``, or
-    ``"fixed"``: never fitted by gradient) and, for a linear one, its ``typical`` magnitude
-    (the fit's step unit when it starts at 0). ``default`` (``default=…``) makes it
-    optional."""
+    ``"fixed"``: never fitted by gradient), for a linear one its ``typical`` magnitude
+    (the fit's step unit when it starts at 0), and ``free_start``: the value a fit starts a
+    field from when it is freed while 0 (a value it could not leave on its scale; None:
+    such a start is refused). ``default`` (``default=…``) makes it optional."""
     if law not in LAWS or scale not in ("log", "linear", "fixed"):
         raise ValueError(f"bad field declaration: law {law!r}, scale {scale!r}")
     return eqx.field(
         metadata={"unit": unit, "meaning": meaning, "law": law, "range": (low, high),
-                  "scale": scale, "typical": typical},
+                  "scale": scale, "typical": typical, "free_start": free_start},
         **default,
     )
 
@@ -116,13 +117,13 @@ class Params(eqx.Module):
     Ks: ArrayLike = _param("N m/rad", "joint stiffness of the spring pair", law="positive",
                            low=1e-4, high=1e4, scale="log")
     Beq: ArrayLike = _param("N m s/rad", "viscous damping on the hub (without back-EMF)",
-                            law="nonnegative", low=0.0, high=10.0, scale="linear")
+                            law="nonnegative", low=0.0, high=10.0, free_start=1e-3, scale="linear")
     Bl: ArrayLike = _param("N m s/rad", "viscous damping of the joint deflection",
-                           law="nonnegative", low=0.0, high=10.0, scale="linear")
+                           law="nonnegative", low=0.0, high=10.0, free_start=1e-3, scale="linear")
     Km: ArrayLike = _param("V s/rad", "motor back-EMF constant", law="nonnegative", low=0.0,
-                           high=10.0, scale="log")
+                           high=10.0, free_start=7.7e-3, scale="log")
     Kt: ArrayLike = _param("N m/A", "motor torque constant", law="nonnegative", low=0.0, high=10.0,
-                           scale="log")
+                           free_start=7.7e-3, scale="log")
     Kg: ArrayLike = _param("1", "gearbox ratio", law="positive", low=1e-2, high=1e4, scale="log")
     Rm: ArrayLike = _param("ohm", "armature resistance", law="positive", low=1e-3, high=1e3,
                            scale="log")
@@ -130,19 +131,20 @@ class Params(eqx.Module):
                               scale="log")
     eta_m: ArrayLike = _param("1", "motor efficiency", law="efficiency", low=0.0, high=1.0,
                               scale="log")
-    m: ArrayLike = _param("kg", "arm mass", law="nonnegative", low=0.0, high=100.0, scale="log")
+    m: ArrayLike = _param("kg", "arm mass", law="nonnegative", low=0.0, high=100.0,
+                          free_start=0.064, scale="log")
     h: ArrayLike = _param("m", "hinge to centre-of-gravity distance", law="nonnegative", low=0.0,
-                          high=10.0, scale="log")
+                          high=10.0, free_start=0.15, scale="log")
     g: ArrayLike = _param("m/s^2", "gravity in the swing plane (0: horizontal rig)",
                           law="nonnegative", low=0.0, high=30.0, scale="log")
     Tc: ArrayLike = _param("N m", "Coulomb friction torque on the hub", law="nonnegative", low=0.0,
-                           high=100.0, scale="linear")
+                           high=100.0, free_start=0.01, scale="linear")
     u0: ArrayLike = _param("V", "actuator (amplifier) voltage bias", law="real", low=-10.0,
                            high=10.0, scale="linear", typical=0.1, default=0.0)
     delay: int = eqx.field(static=True, default=0, converter=_as_delay,
                            metadata={"unit": "samples", "meaning": "input delay",
                                      "law": "count", "range": (0, 1000), "scale": "fixed",
-                                     "typical": 1.0})
+                                     "typical": 1.0, "free_start": None})
     gs: ArrayLike = _param("1", "gauge gain of the deflection channel", law="positive",
                            low=1e-3, high=1e3, scale="log", default=1.0)
     Jl2: ArrayLike | None = _param("kg m^2", "link mode 2 inertia", law="positive", low=1e-9,
@@ -151,7 +153,7 @@ class Params(eqx.Module):
                                    low=1e-4, high=1e5, scale="log", default=None)
     Bl2: ArrayLike | None = _param("N m s/rad", "link mode 2 damping", law="nonnegative",
                                    low=0.0, high=10.0, scale="linear", typical=1e-4,
-                                   default=None)
+                                   free_start=1e-4, default=None)
     c2: ArrayLike | None = _param("1", "link mode 2 output weight in the gauge", law="real",
                                   low=-100.0, high=100.0, scale="linear", default=None)
     Jl3: ArrayLike | None = _param("kg m^2", "link mode 3 inertia", law="positive", low=1e-9,
@@ -160,7 +162,7 @@ class Params(eqx.Module):
                                    low=1e-4, high=1e5, scale="log", default=None)
     Bl3: ArrayLike | None = _param("N m s/rad", "link mode 3 damping", law="nonnegative",
                                    low=0.0, high=10.0, scale="linear", typical=1e-4,
-                                   default=None)
+                                   free_start=1e-4, default=None)
     c3: ArrayLike | None = _param("1", "link mode 3 output weight in the gauge", law="real",
                                   low=-100.0, high=100.0, scale="linear", default=None)
 
@@ -218,6 +220,16 @@ PARAM_SCALES: dict[str, str] = {f.name: f.metadata["scale"] for f in _FIELDS}
 """How a fit moves each field: ``"log"`` (kept positive), ``"linear"`` (may be 0 or signed,
 bounded by its law) or ``"fixed"`` (an integer, chosen by comparing fits, never by
 gradient)."""
+
+FREE_STARTS: dict[str, float] = {f.name: f.metadata["free_start"] for f in _FIELDS
+                                 if f.metadata["free_start"] is not None}
+"""Where :func:`sysid.fit` starts a field freed while 0, which its scale cannot leave (a
+log scale never reaches 0; a linear one steps in units of the start): Beq and Bl 1e-3
+N m s/rad (Bl: about 1 % damping of the SRV02 joint, 2·0.01·√(Ks Jl)), Km 7.7e-3 V s/rad
+and Kt 7.7e-3 N m/A (the SRV02 motor), m 0.064 kg and h 0.15 m (the ROTFLEX arm), Tc 0.01
+N m (10 mN m of hub friction: the guess the SRV02 study starts from; the motor's torque
+at 0.5 V stalled is 64 mN m) and Bl2, Bl3 1e-4 N m s/rad. The fit says when it used one
+(:attr:`~sysid.FitResult.schema_starts`)."""
 
 PARAM_RANGES: dict[str, tuple[float, float]] = {f.name: f.metadata["range"] for f in _FIELDS}
 """Physical range ``(low, high)`` of each field, both ends inclusive, in its SI unit: two to

@@ -29,6 +29,7 @@ two estimates differ by more than their combined 95 % interval is named as not r
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 import time
@@ -41,7 +42,7 @@ import numpy as np
 from .errors import ArgumentError
 from .fit_problem import _measured, _records
 from .fit_result import FitResult
-from .identify import fit
+from .identify import check_fit, fit
 from .params import PARAM_NAMES, Params, out_of_range
 from .plants import PLANT_SPECS, Plant, get_plant
 from .progress import Progress
@@ -203,6 +204,9 @@ class CandidateResult(NamedTuple):
             "cross_check_modes_hz": (None if self.cross_check_hz is None
                                      else [list(m) for m in self.cross_check_hz]),
             "converged": fitted.converged, "verdict": fitted.verdict,
+            "suspect_reasons": list(fitted.suspect_reasons),
+            "starts": None if fitted.start_spread is None else fitted.start_spread.to_dict(),
+            "schema_starts": dict(fitted.schema_starts) or None,
             "fit_seconds": self.seconds,
         }
 
@@ -256,8 +260,11 @@ def select(
     ``validate`` records (module docstring). ``candidates`` are :class:`Candidate` or their
     text. ``fit_options`` go to :func:`sysid.fit` (e.g. ``segment_duration``,
     ``max_samples``). ``progress`` receives the fits' reports, ``detail`` naming the
-    candidate. Raises :class:`~sysid.ArgumentError` for a bad candidate or criterion before
-    any fit."""
+    candidate. Before any fit, every candidate, delay and start passes every check of
+    :func:`sysid.identify.check_fit` (free parameters, method, bounds, ties, the records'
+    length, ``starts``): a bad one raises :class:`~sysid.ArgumentError` naming the candidate
+    and the fix. Each fit screens ``starts`` starts (:mod:`sysid.starts`; default
+    :data:`~sysid.starts.DEFAULT_STARTS`), and its verdict says when they disagree."""
     if criterion not in CRITERIA:
         raise ArgumentError(f"criterion must be one of {', '.join(CRITERIA)}, got "
                             f"{criterion!r}", argument="criterion")
@@ -268,16 +275,7 @@ def select(
     if not parsed:
         raise ArgumentError("select needs at least one candidate", argument="candidates")
     records, checks = _records(records), _records(validate)
-    starts = []
-    for candidate in parsed:  # every start checked before the first fit
-        plant = get_plant(candidate.plant)
-        start = init.replace(**dict(candidate.settings)) if candidate.settings else init
-        plant.check_params(start, source=f"candidate {candidate.describe()!r}")
-        unused = [n for n in candidate.free if n not in plant.param_names]
-        if unused:
-            raise ArgumentError(f"candidate {candidate.describe()!r}: plant {plant.spec} does "
-                                f"not use parameter {unused[0]!r}", argument="candidates")
-        starts.append((plant, start))
+    starts = check_candidates(parsed, records, init=init, **fit_options)
     results = []
     for candidate, (plant, start) in zip(parsed, starts, strict=True):
         tries = [_fit_candidate(candidate, plant, start.replace(delay=d) if candidate.delays
@@ -286,6 +284,44 @@ def select(
                  for d in (candidate.delays or (int(start.delay),))]
         results.append(max(tries, key=lambda r: r.score))
     return Selection(_rank(results, criterion, fit_margin), criterion, float(fit_margin))
+
+
+def check_candidates(candidates: Sequence[Candidate], records: Any, *, init: Params,
+                     **fit_options: Any) -> list[tuple[Plant, Params]]:
+    """Every check of every candidate, delay and start before any work (:func:`select`):
+    the plant and start of each candidate, or :class:`~sysid.ArgumentError` naming the
+    candidate and the fix."""
+    records = _records(records)
+    unknown = sorted(set(fit_options) - _FIT_OPTIONS)
+    if unknown:
+        raise ArgumentError(f"select: {unknown[0]!r} is not an option of sysid.fit (options: "
+                            f"{', '.join(sorted(_FIT_OPTIONS))})", argument=unknown[0])
+    starts = []
+    for candidate in candidates:
+        plant = get_plant(candidate.plant)
+        where = f"candidate {candidate.describe()!r}"
+        start = init.replace(**dict(candidate.settings)) if candidate.settings else init
+        plant.check_params(start, source=where)
+        if candidate.method == "zoh":
+            nonlinear = [n for n in candidate.free if n in plant.nonlinear_parameters]
+            if nonlinear:
+                raise ArgumentError(f"{where}: {nonlinear[0]!r} acts only in the nonlinear "
+                                    "model; drop method=zoh (or write method=ode) to fit it, "
+                                    f"or leave {nonlinear[0]} out of free=",
+                                    argument="candidates")
+        for delay in candidate.delays or (int(start.delay),):
+            try:
+                check_fit(records, start.replace(delay=delay), free=candidate.free,
+                          method=candidate.method_for(plant), plant=plant, **fit_options)
+            except ArgumentError as err:
+                raise ArgumentError(f"{where}: {err}", argument="candidates") from None
+        starts.append((plant, start))
+    return starts
+
+
+_FIT_OPTIONS = frozenset(inspect.signature(fit).parameters) - {
+    "experiments", "init", "free", "method", "plant", "progress"}
+"""The keywords :func:`select` passes on to :func:`sysid.fit`."""
 
 
 def _rank(results: list[CandidateResult], criterion: str,
@@ -324,8 +360,9 @@ def _fit_candidate(candidate, plant, start, records, checks, cross_check, progre
     if cross_check and modes:
         interior = tuple(n for n in candidate.free if n not in result.at_bound)  # e.g. 0
         again = fit(checks, result.params, free=interior, method=method, plant=plant,
-                    warm_start_steps=0, mode_search=None,
-                    **{k: v for k, v in fit_options.items() if k != "mode_search"})
+                    warm_start_steps=0, mode_search=None, starts=1,
+                    **{k: v for k, v in fit_options.items()
+                       if k not in ("mode_search", "starts")})
         recheck = _modes_hz(again, plant)
     return CandidateResult(candidate, int(start.delay), method, result, held, rest,
                            _mean_fit(held.fit_percent), _mean_fit(rest.fit_percent), criteria,

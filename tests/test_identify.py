@@ -87,8 +87,9 @@ def test_bad_starts_and_arguments():
     record = _record(Q, PRBS[:500])
     with pytest.raises(ValueError, match="unknown parameter 'Kx'"):
         fit(record, Q, free=("Kx",))
-    with pytest.raises(ValueError, match="'Bl' must start positive"):
-        fit(record, Q, free=("Bl",))
+    # Bl = 0 freed starts from its schema value (sysid.params.FREE_STARTS); g has none
+    with pytest.raises(ValueError, match="'g' must start positive"):
+        fit(record, Q, free=("g",))
     with pytest.raises(FitError, match="cannot be simulated"):
         fit(record, eqx.tree_at(lambda p: (p.Ks, p.Jh), Q, (-5e3, 1e-6)), free=("Jl",))
 

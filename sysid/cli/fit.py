@@ -15,6 +15,7 @@ import sysid
 
 from .. import data, fit_checks
 from ..covariance import CI_METHODS
+from ..identify import check_fit
 from ..simulate import METHODS
 from ._common import (
     CommandError,
@@ -84,6 +85,7 @@ def register(commands) -> None:
                      help="refit on K contiguous blocks of the log (each log alone when there "
                      "are several) and flag a model error when they disagree beyond their "
                      "intervals")
+    add_starts_argument(fit)
     fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
     fit.add_argument("--min-fit", type=float, default=fit_checks.SUSPECT_FIT_PERCENT, metavar="PCT",
                      help="a channel whose FIT %% is below this marks the result suspect "
@@ -94,6 +96,7 @@ def register(commands) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.min_fit) and args.min_fit <= 100):
         raise CommandError(f"--min-fit must be a FIT percentage <= 100, got {args.min_fit:g}")
+    check_starts(args.starts)
     params, label, plant = parameters(args.init, args.set, flag="--init", plant=args.plant)
     free = tuple(name.strip() for name in args.free.split(",") if name.strip())
     unknown = [name for name in free if name not in sysid.PARAM_NAMES]
@@ -115,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.continuity) and args.continuity >= 0):
         raise CommandError(f"--continuity must be a finite weight >= 0, got {args.continuity:g}")
     samples = sum(len(r.t) for r in records)
-    try:
-        fit_checks.check_records(records, params, free=free, segment_duration=args.segment,
-                                 plant=plant, max_samples=max_samples(args))
+    try:  # every check of the fit before any work
+        check_fit(records, params, free=free, bounds=bounds, ties=ties, method=args.method,
+                  plant=plant, segment_duration=args.segment, continuity_weight=args.continuity,
+                  max_samples=max_samples(args), ci=args.ci, folds=args.folds,
+                  criterion=args.criterion, starts=args.starts)
     except sysid.SysidError as err:
         raise CommandError(str(err)) from None
     warn_reversed_deflections([*records, *checks], [*args.data, *args.validate], params)
@@ -129,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                            segment_duration=args.segment, continuity_weight=args.continuity,
                            min_fit_percent=args.min_fit, plant=plant,
                            progress=_show_progress, ci=args.ci, folds=args.folds,
-                           criterion=args.criterion)
+                           criterion=args.criterion, starts=args.starts)
         comparison = (sysid.compare(checks, result.params, method=args.method, plant=plant)
                       if checks else None)
     except ValueError as err:
@@ -145,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
     for follower, leader in sorted(ties.items()):
         print(f"{follower:<10} {float(getattr(result.params, follower)):13.6g} (tied to {leader})")
     _print_fit_summary(result, validation)
+    print_starts(result)
     if comparison is not None and len(checks) > 1:
         for text, scores in zip(args.validate, comparison.fit_percent, strict=True):
             print(f"  validation {text}: {fit_cells(scores)}")
@@ -158,6 +164,35 @@ def run(args: argparse.Namespace) -> int:
               f"{SUSPECT_STATUS}")
         return SUSPECT_STATUS
     return 0
+
+
+def add_starts_argument(command) -> None:
+    """``--starts N``: the seeded starts each fit screens (sysid.starts)."""
+    from ..starts import DEFAULT_STARTS
+
+    command.add_argument("--starts", type=int, default=DEFAULT_STARTS, metavar="N",
+                         help="fit N starts at once (the given one, one from the data's mode "
+                         "frequency, seeded ones within x1/2 .. x2) and continue from the "
+                         "best; starts that reach other optima with similar losses make the "
+                         "result suspect (default %(default)s; 1: the given start alone)")
+
+
+def check_starts(value: int) -> None:
+    """Refuse a ``--starts`` outside 1 … MAX_STARTS."""
+    from ..identify import MAX_STARTS
+
+    if not 1 <= value <= MAX_STARTS:
+        raise CommandError(f"--starts must be a whole number in 1 … {MAX_STARTS}, got {value} "
+                           "(1 fits from the given start alone)")
+
+
+def print_starts(result) -> None:
+    """The schema starts used and the one-line summary of the start screening."""
+    for name, value in result.schema_starts.items():
+        print(f"note: {name} was freed at 0, which its scale cannot leave; it started from "
+              f"{value:g} {sysid.PARAM_UNITS[name]} (sysid.params.FREE_STARTS)")
+    if result.start_spread is not None:
+        print(result.start_spread.summary())
 
 
 def _show_progress(report: sysid.Progress) -> None:

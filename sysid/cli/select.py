@@ -13,7 +13,7 @@ import numpy as np
 
 import sysid
 
-from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate
+from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate, check_candidates
 from ._common import (
     CommandError,
     add_data_argument,
@@ -27,6 +27,7 @@ from ._common import (
     read_logs,
     warn_reversed_deflections,
 )
+from .fit import add_starts_argument, check_starts
 
 
 def register(commands) -> None:
@@ -58,6 +59,7 @@ def register(commands) -> None:
                      help="skip refitting each candidate on the validation logs (the check "
                      "that each mode's frequency is reproducible)")
     add_log_arguments(sel)
+    add_starts_argument(sel)
     sel.add_argument("--out", required=True, metavar="DIR", help="output folder")
     add_output_options(sel, folder=True)
 
@@ -80,15 +82,12 @@ def run(args: argparse.Namespace) -> int:
         inputs.append(args.init)
     target = plan_folder(args.out, "--out", force=args.force, command="select", inputs=inputs)
     limit = max_samples(args)
-    for candidate in candidates:  # every candidate's work bounded and its start checked first
-        plant = sysid.get_plant(candidate.plant)
-        start = params.replace(**dict(candidate.settings)) if candidate.settings else params
-        try:
-            plant.check_params(start, source=f"candidate {candidate.describe()!r}")
-            sysid.fit_checks.check_records([*records, *checks], start, free=candidate.free,
-                                           plant=plant, max_samples=limit)
-        except sysid.SysidError as err:
-            raise CommandError(f"--candidates: {err}") from None
+    check_starts(args.starts)
+    try:  # every candidate, delay and start checked, and its work bounded, before any fit
+        check_candidates(candidates, [*records, *checks], init=params, max_samples=limit,
+                         starts=args.starts)
+    except sysid.SysidError as err:
+        raise CommandError(f"--candidates: {err}") from None
     warn_reversed_deflections([*records, *checks], [*args.data, *args.validate], params)
     print(f"selecting among {len(candidates)} candidate(s) on {len(records)} estimation and "
           f"{len(checks)} validation log(s) ...", flush=True)
@@ -96,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         selection = sysid.select(records, candidates, init=params, validate=checks,
                                  criterion=args.criterion, fit_margin=args.fit_margin,
                                  cross_check=not args.no_cross_check, progress=_show_progress,
-                                 max_samples=limit)
+                                 max_samples=limit, starts=args.starts)
     except (ValueError, sysid.ArgumentError) as err:
         raise CommandError(str(err)) from None
     except sysid.FitError as err:
@@ -124,6 +123,10 @@ def selection_table(selection: sysid.Selection) -> str:
                      + f"{r.criteria[selection.criterion]:>12.5g}{r.seconds:>8.1f}")
         for finding in r.unphysical:
             lines.append(f"{'':5}unphysical: {finding}")
+        if r.fit.start_spread is not None:
+            lines.append(f"{'':5}{r.fit.start_spread.summary()}")
+        for reason in r.fit.suspect_reasons:
+            lines.append(f"{'':5}suspect: {reason}")
     best = selection.best
     lines.append(f"chosen: {best.candidate.describe()} (delay {best.delay})")
     for name in best.candidate.free:

@@ -138,6 +138,13 @@ class Plant(eqx.Module):
                                   "which is absent (give it in the parameter file or with "
                                   f"--set {name}=…)", argument=name)
 
+    def consistency(self, params: Params, *, free=None) -> list[str]:
+        """Physical relations between the parameters the data cannot check (a scale that
+        maps onto two parameters at once): one sentence per broken relation, each a reason
+        for a fit's ``"suspect"`` verdict. ``free`` (None: all) names the fitted parameters;
+        a relation among fixed ones only is the user's. None by default."""
+        return []
+
     @abc.abstractmethod
     def coefficients(self, params: Params) -> Any:
         """The combinations of parameters :meth:`rates` uses (a PyTree, broadcast over the

@@ -27,6 +27,15 @@ from ._base import LinearModel, Plant
 MAX_MODES = 3
 """The most link modes :class:`FlexLink` carries (the fields of :class:`~sysid.Params`)."""
 
+TORQUE_TO_EMF_BAND = (0.5, 2.0)
+"""The range of Kt/Km :meth:`FlexLink.consistency` accepts. A DC motor's torque constant
+[N m/A] and back-EMF constant [V s/rad] are one number in SI (the power balance Kt·i·ω =
+Km·ω·i); the model's efficiencies ηg ηm carry the losses, so a fit that moves Kt/Km far
+from 1 has absorbed something else: angles logged in degrees read as radians scale Kt by
+57.3 and Km by 1/57.3 (Kt/Km = 3283) while every FIT stays the same, since only Kt·c and
+Km/c are seen. The Quanser data sheet's 7.683e-3 / 7.678e-3 is 1.0007; a factor 2 either
+way leaves room for a rig whose constants are quoted on another basis."""
+
 
 def motor_gains(params: Params) -> tuple[Array, Array]:
     """Voltage gain bV [N m/V] and back-EMF damping Bemf [N m s/rad] on the load shaft.
@@ -107,6 +116,23 @@ class FlexLink(Plant):
         """The hub's Coulomb friction (tanh-smoothed; zero slope at rest, so the linear
         model has no trace of it)."""
         return ("Tc",)
+
+    def consistency(self, params: Params, *, free=None) -> list[str]:
+        """Kt/Km outside :data:`TORQUE_TO_EMF_BAND` when Kt or Km was fitted (``free``)."""
+        if free is not None and not {"Kt", "Km"} & set(free):
+            return []
+        kt, km = float(params.Kt), float(params.Km)
+        low, high = TORQUE_TO_EMF_BAND
+        if not (kt > 0 and km > 0) or low <= kt / km <= high:
+            return []
+        ratio = kt / km
+        hint = ("if the log's angles are in degrees, read it with --units deg (a scale c on "
+                "both angles gives Kt·c and Km/c, which no FIT can see)" if ratio > high else
+                "check the angles' units and scales (--units, --scale) and the fixed motor "
+                "and gear constants (Kg, Rm, the efficiencies)")
+        return [f"Kt/Km = {ratio:.3g} (Kt {kt:.4g} N m/A, Km {km:.4g} V s/rad) is outside "
+                f"{low:g} … {high:g}: a DC motor's torque and back-EMF constants are equal in "
+                f"SI; {hint}"]
 
     @property
     def higher_mode_parameters(self) -> tuple[tuple[str, ...], ...]:
