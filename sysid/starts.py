@@ -46,6 +46,9 @@ difference of the loss moves 100 − FIT by 0.5 % of itself (98.00 → 97.99 %):
 digit the commands print, and a fiftieth of ``select``'s 0.5-point FIT margin. Optima that
 close are ones the user cannot tell apart by their fit."""
 
+MIN_COHERENCE = 0.5
+""":func:`mode_frequency` trusts a peak where the voltage → α coherence reaches this."""
+
 AGREEMENT = 1e-3
 """Estimates of two starts closer than this fraction agree even without intervals (a
 parameter at a bound or unidentified has none)."""
@@ -167,7 +170,8 @@ def mode_frequency(record: Any, low_hz: float, high_hz: float) -> float | None:
     angle θ to the deflection α, through their cross spectra with the voltage u (Welch: Hann
     windows of a quarter of the record, half overlapping, zero-padded 8×; the noise of θ
     and α, uncorrelated with u, averages out of both), within ``low_hz`` … ``high_hz``;
-    None where it is not a clear peak (at the band's edge, or under 3× the band's median).
+    None where it is not a clear peak (at the band's edge, under 3× the band's median, or
+    where the voltage → α coherence is below :data:`MIN_COHERENCE`).
     Held at the hub, α/θ = −s²/(s² + 2ζω s + ω²): its peak is the hub-held mode frequency
     ω/2π, whatever the motor model. On the shipped PRBS log 4.10 Hz (truth 4.08 Hz)."""
     u = np.asarray(record.u, float)
@@ -187,10 +191,14 @@ def mode_frequency(record: Any, low_hz: float, high_hz: float) -> float | None:
 
     to_theta = np.zeros(padded // 2 + 1, complex)
     to_alpha = np.zeros(padded // 2 + 1, complex)
+    input_power = np.zeros(padded // 2 + 1)
+    alpha_power = np.zeros(padded // 2 + 1)
     for begin in range(0, n - size + 1, size // 2):
-        v = np.conj(spectrum(u, begin))
-        to_theta += v * spectrum(theta, begin)
-        to_alpha += v * spectrum(alpha, begin)
+        v, a = spectrum(u, begin), spectrum(alpha, begin)
+        to_theta += np.conj(v) * spectrum(theta, begin)
+        to_alpha += np.conj(v) * a
+        input_power += np.abs(v) ** 2
+        alpha_power += np.abs(a) ** 2
     f = np.fft.rfftfreq(padded, dt)
     band = (f >= low_hz) & (f <= min(high_hz, 0.4 / dt)) & (np.abs(to_theta) > 0)
     if band.sum() < 5:
@@ -198,6 +206,12 @@ def mode_frequency(record: Any, low_hz: float, high_hz: float) -> float | None:
     gain = np.abs(to_alpha[band]) / np.abs(to_theta[band])
     k = int(np.argmax(gain))
     if k == 0 or k == gain.size - 1 or gain[k] < 3 * np.median(gain):
+        return None
+    # u → θ has a zero at the hub-held frequency, so the ratio peaks there even when α is
+    # noise: the peak counts only where α answers the voltage (coherence)
+    where = np.flatnonzero(band)[k]
+    coherence = np.abs(to_alpha[where]) ** 2 / (input_power[where] * alpha_power[where])
+    if not coherence >= MIN_COHERENCE:
         return None
     # a parabola through the log gains of the peak and its neighbours
     y0, y1, y2 = np.log(gain[k - 1:k + 2])
