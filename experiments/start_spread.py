@@ -10,12 +10,15 @@ says: the best, the same optimum (every estimate within the 95 % intervals), ano
 optimum at a similar loss (which makes the fit suspect), or a worse optimum; then the full
 fit's verdict and reasons. Skips a case whose log is absent.
 
-    python experiments/start_spread.py [--starts 10] [--cases srv02-zoh,srv02-ode,asen6]
+    python experiments/start_spread.py [--starts 10] [--cases srv02-zoh,srv02-ode,asen6,…]
+
+("from ×" is the start's largest factor from the given start over the free parameters.)
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -54,14 +57,28 @@ def asen6():
     return record, start, sysid.DEFAULT_FREE, "zoh"
 
 
+def asen6_friction():
+    """Unit 6's first 5 s with experiments/second_rig.py's loader and start (the lab's
+    constants, Bl for 2 % damping, Tc 0.02 N m), its friction candidate's free set."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from second_rig import load_station, rig_start
+
+    if not ASEN6.is_file():
+        return None
+    start = rig_start()
+    record, _ = load_station(ASEN6, start)
+    return (sysid.data.crop(record, None, 5.0), start,
+            ("Ks", "Jl", "Km", "Kt", "Tc", "Beq", "Bl"), "ode")
+
+
 CASES = {"srv02-zoh": lambda: srv02("zoh"), "srv02-ode": lambda: srv02("ode"),
-         "asen6": asen6}
+         "asen6": asen6, "asen6-friction": asen6_friction}
 
 
 def table(result: sysid.FitResult) -> str:
     """One row per start (module docstring)."""
     spread = result.start_spread
-    head = (f"{'start':>5}  {'origin':<44}" + "".join(f"{n:>11}" for n in spread.free)
+    head = (f"{'start':>5}  {'origin':<44}{'from ×':>8}" + "".join(f"{n:>11}" for n in spread.free)
             + f"{'loss':>12}{'Δloss %':>9}  says")
     lines = [head]
     for k in range(len(spread.losses)):
@@ -80,7 +97,9 @@ def table(result: sysid.FitResult) -> str:
         else:
             says = "worse optimum"
         says += "" if spread.converged[k] else " (not converged)"
-        lines.append(f"{k + 1:>5}  {spread.origins[k][:44]:<44}"
+        factor = max(math.exp(abs(math.log(a / b))) if a > 0 and b > 0 else 1.0
+                     for a, b in zip(spread.starts[k], spread.starts[0], strict=True))
+        lines.append(f"{k + 1:>5}  {spread.origins[k][:44]:<44}{factor:>8.3g}"
                      + "".join(f"{v:>11.4g}" for v in spread.estimates[k])
                      + f"{spread.losses[k]:>12.6g}{100 * rel:>9.3g}  {says}")
     lines.append(f"final fit (from start {spread.continued_from + 1}): verdict "

@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .errors import ParamsError
 from .fit_result import Z95
 from .params import PARAM_RANGES, Params
 from .plants import Plant
@@ -339,8 +340,11 @@ def screen_starts(records, init: Params, free: tuple[str, ...], *, count: int, s
     count = min(count, int(max_samples // max(entries, 1)))
     if count < 2:
         return skipped(free, "the Jacobians of two starts pass --max-samples", seed), init
-    candidates, origins = seeded_starts(init, free, count=count, seed=seed, plant=plant,
-                                        bounds=bounds, record=record)
+    try:
+        candidates, origins = seeded_starts(init, free, count=count, seed=seed, plant=plant,
+                                            bounds=bounds, record=record)
+    except ParamsError as err:  # a start built around the laws (jax.tree_at): fit says why
+        return skipped(free, f"the start breaks a physical law ({err})", seed), init
     spread, batch = screen(record, candidates, origins, free=free, seed=seed,
                            record_index=index, plant=plant, method=method, bounds=bounds,
                            estimate_x0=estimate_x0, coulomb_smoothing=coulomb_smoothing,
