@@ -97,17 +97,25 @@ class StartSpread(NamedTuple):
         return out
 
     def reasons(self) -> list[str]:
-        """The suspect reasons: one per start at a different optimum with a similar loss."""
-        lines = []
-        for k in self.distinct:
-            differ = [f"{name} {self.estimates[k][i]:.4g} vs {self.estimates[self.best][i]:.4g}"
-                      for i, name in enumerate(self.free)
-                      if _differ(self, k, self.best, i)]
-            lines.append(f"start {k + 1} ({self.origins[k]}) reaches another optimum with a "
-                         f"loss within {100 * self.relative_loss(k):.2g} % of the best "
-                         f"(start {self.best + 1}): {', '.join(differ)}, beyond their 95 % "
-                         "intervals; the answer hangs on the start (fix or bound a parameter)")
-        return lines
+        """The suspect reason (one line, or none): the starts at a different optimum with a
+        similar loss, and the range of each parameter that differs among them."""
+        if not self.distinct:
+            return []
+        group = (self.best, *self.distinct)
+        names = [name for i, name in enumerate(self.free)
+                 if any(_differ(self, k, self.best, i) for k in self.distinct)]
+        ranges = []
+        for name in names:
+            i = self.free.index(name)
+            values = [self.estimates[k][i] for k in group]
+            ranges.append(f"{name} {min(values):.4g} … {max(values):.4g} (best "
+                          f"{self.estimates[self.best][i]:.4g})")
+        worst = max(self.relative_loss(k) for k in self.distinct)
+        starts = ", ".join(str(k + 1) for k in self.distinct)
+        return [f"{len(self.distinct)} of {len(self.losses)} starts ({starts}) reach other "
+                f"optima with losses within {100 * worst:.2g} % of the best (start "
+                f"{self.best + 1}): {'; '.join(ranges)}, beyond their 95 % intervals; the "
+                f"answer hangs on the start (fix or bound one of {', '.join(names)})"]
 
     def summary(self) -> str:
         """One line for the command's output."""

@@ -48,9 +48,12 @@ def test_fit_warns_about_an_unidentifiable_combination(tmp_path, capsys):
     status = main(["fit", str(DATA / "quanser2010_square.csv"), "--init", "quanser2010",
                    "--free", "Ks,Jl,Kt,Rm", "--set", "Rm=3", "--out", str(tmp_path / "f")])
     printed = capsys.readouterr().out
-    assert status == 0
+    # the seeded starts end at other points of the Kt/Rm valley: suspect (issue 31)
+    assert status == 3
     assert "cannot determine" in printed and "Kt" in printed and "Rm" in printed
     result = json.loads((tmp_path / "f" / "result.json").read_text())
+    assert any("hangs on the start" in r and "Kt" in r and "Rm" in r
+               for r in result["suspect_reasons"])
     assert not result["identifiability"]["ok"]
     assert result["params"]["Rm"]["ci95"] is None
 
