@@ -126,7 +126,8 @@ class StartSpread(NamedTuple):
         verdict = (f"{len(self.distinct)} at another optimum with a similar loss: SUSPECT"
                    if self.distinct else "the others agree")
         return (f"starts: {len(self.losses)} (seed {self.seed}), best start "
-                f"{self.best + 1} ({self.origins[self.best]}), loss {self.losses[self.best]:.6g}; "
+                f"{self.best + 1} ({self.origins[self.best]}), loss {self.losses[self.best]:.6g}, "
+                f"the fit went on from start {self.continued_from + 1}; "
                 f"{worse} ended at a loss {100 * SIMILAR_LOSS:g} % or more above it; {verdict}; "
                 "spread of the "
                 f"estimates within {100 * SIMILAR_LOSS:g} % of the best loss: {spread}")
