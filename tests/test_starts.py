@@ -15,6 +15,7 @@ from sysid import signals
 from sysid.cli import main
 from sysid.params import FREE_STARTS
 from sysid.plants.link import TORQUE_TO_EMF_BAND
+from sysid.select import Candidate, check_candidates
 from sysid.starts import SIMILAR_LOSS, mode_frequency
 
 Q = sysid.load_params("quanser2010")
@@ -51,6 +52,11 @@ def test_a_nonlinear_only_parameter_with_method_zoh_is_refused_before_any_fit():
                          validate=record, cross_check=False, progress=reports.append,
                          **options)
     assert reports == []
+    # the issue's third candidate, Bl freed at Bl = 0, passes the checks: the fit starts it
+    # from the schema value instead of refusing it after the other candidates' work
+    (checked,) = check_candidates([Candidate.parse("flexjoint free=Ks,Jl,Km,Kt,Bl")], record,
+                                  init=Q)
+    assert checked[1].Bl == 0
 
 
 def test_the_select_command_refuses_sel06_in_one_line_before_fitting(tmp_path, capsys):
