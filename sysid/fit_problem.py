@@ -61,9 +61,13 @@ def _records(experiments) -> list:
 
 def _measured(record, plant: Plant) -> np.ndarray:
     """The record's measured channels (m, N), named by ``plant.measured``."""
+    return np.stack(_channels(record, plant))
+
+
+def _channels(record, plant: Plant) -> list[np.ndarray]:
+    """The record's measured channels as m arrays (N,), not copied when they are float."""
     try:
-        return np.stack([np.asarray(getattr(record, name), dtype=float)
-                         for name in plant.measured])
+        return [np.asarray(getattr(record, name), dtype=float) for name in plant.measured]
     except AttributeError as err:
         raise ValueError(f"plant {plant.spec} compares the channels {plant.measured}: the "
                          f"record has no {err.name!r}") from None

@@ -318,16 +318,47 @@ def _fit_percent(measured: np.ndarray, predicted: np.ndarray) -> float:
                               / np.linalg.norm(measured - measured.mean())))
 
 
+FREE_RUN_CHUNK = 1 << 17
+"""Samples per simulated chunk of a long record in :func:`free_run` (``"zoh"``): the record
+is simulated chunk by chunk, each from the state the last one ended in, into one (N, n)
+array, so that no more than a chunk of the simulation's intermediates is ever formed (and
+every chunk has one length: one compile). ZOH chunking is exact up to rounding (~1e-15)."""
+
+
 def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
     """Simulate one record from ``x0``; its states (N, n), FIT % and residual whiteness per
-    measured channel."""
-    traj = simulate(params, u, dt=dt, x0=x0, method=method, plant=plant,
-                    coulomb_smoothing=coulomb_smoothing)
-    x = np.asarray(traj.x)
-    y = np.asarray(y)
-    outputs = x @ np.asarray(traj.output_matrix).T  # on the host: no small compiled ops
-    fitted = [outputs[:, plant.output_names.index(name)] for name in plant.measured]
-    fits = {c: _fit_percent(y[i], fitted[i]) for i, c in enumerate(plant.measured)}
-    white = {c: whiteness(y[i] - fitted[i], lags=min(25, y.shape[1] - 3))
-             for i, c in enumerate(plant.measured)}
-    return x, fits, white
+    measured channel. ``u`` (N,) [V]; ``y`` the measured channels, (m, N) or m arrays (N,).
+
+    With ``"zoh"`` a record longer than :data:`FREE_RUN_CHUNK` is simulated in chunks of
+    that many samples, each carrying the state on (the delay applied across the chunks), and
+    the channels are scored one at a time: beyond the states, the peak is two (N,) arrays."""
+    u = np.asarray(u, dtype=float)
+    samples = u.shape[0]
+    chunk = FREE_RUN_CHUNK if method == "zoh" and samples > FREE_RUN_CHUNK else samples
+    delay = min(params.delay, samples)
+    held = params.replace(delay=0) if delay else params  # the delay is applied here instead
+    states = np.empty((samples, plant.n_states))
+    state = x0
+    for start in range(0, samples, chunk):
+        # one sample past the chunk, whose state the next chunk starts from; the commanded
+        # voltage delayed by d samples, 0 before the record and past its end
+        first, last = start - delay, min(start - delay + chunk + (chunk < samples), samples)
+        commanded = u[max(first, 0):max(last, 0)]
+        length = chunk + (chunk < samples)
+        commanded = np.pad(commanded, (max(-first, 0), length - max(-first, 0) - len(commanded)))
+        traj = simulate(held, commanded, dt=dt, x0=state, method=method, plant=plant,
+                        coulomb_smoothing=coulomb_smoothing)
+        x = np.asarray(traj.x)
+        stop = min(start + chunk, samples)
+        states[start:stop] = x[:stop - start]
+        state = x[-1]
+    rows = np.asarray(plant_output_matrix(plant, params))
+    fits, white = {}, {}
+    for i, c in enumerate(plant.measured):
+        measured = np.asarray(y[i], dtype=float)
+        fitted = states @ rows[plant.output_names.index(c)]  # on the host, one channel
+        fits[c] = _fit_percent(measured, fitted)
+        residual = np.subtract(measured, fitted, out=fitted)
+        white[c] = whiteness(residual, lags=min(25, len(measured) - 3))
+        del fitted, residual
+    return states, fits, white

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .fit_problem import _measured, _records
+from .fit_problem import _channels, _measured, _records
 from .fit_result import _fit_percent, free_run
 from .identify import fit
 from .metrics import WhitenessTest
@@ -78,9 +78,9 @@ def compare(
     else:
         x0s, scores = [], []
         for record in records:
-            y = _measured(record, plant)
-            x0s.append(np.asarray(plant.state_guess(params, y[:, 0], np.zeros(len(y))),
-                                  float))
+            y = _channels(record, plant)  # the record's own arrays, not an (m, N) copy
+            x0s.append(np.asarray(plant.state_guess(params, np.array([c[0] for c in y]),
+                                                    np.zeros(len(y))), float))
             scores.append(free_run(params, np.asarray(record.u, float), y, float(record.dt),
                                    x0s[-1], method, coulomb_smoothing, plant))
         states, fits, white = (list(column) for column in zip(*scores, strict=True))

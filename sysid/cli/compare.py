@@ -13,6 +13,7 @@ import numpy as np
 import sysid
 
 from ..prediction import check_horizon, check_predictor_gain, check_predictor_stable
+from ..simulate import plant_output_matrix
 from ._common import (
     CommandError,
     add_data_argument,
@@ -166,14 +167,19 @@ def run(args: argparse.Namespace) -> int:
             if comparison.prediction_x0 is not None:  # the start the PEM criterion gives
                 entry["prediction_x0"] = [float(v) for v in comparison.prediction_x0[k]]
     rows = [plant.output_names.index(c) for c in plant.measured]
+    measured_outputs = np.asarray(plant_output_matrix(plant, params))[rows]  # (m, n)
+    # each record's states (N, n) are let go once its measured outputs are formed: a
+    # 1e7-sample log's are 320 MB, and its figure needs the outputs (N, m) only
+    states = list(comparison.states)
+    comparison = comparison._replace(states=None)
 
     def fill(folder: Path) -> None:
         from ..plots import plot_fit
 
         (folder / "compare.json").write_text(json_text(document))
-        for k, (record, states) in enumerate(zip(records, comparison.states, strict=True),
-                                             start=1):
-            predicted = np.asarray(plant.outputs(params, states))[:, rows]
+        for k, record in enumerate(records, start=1):
+            predicted = states[k - 1] @ measured_outputs.T  # on the host, as compare scores
+            states[k - 1] = None
             also = None
             if predicting:
                 also = (f"{int(horizon)} steps ahead", [comparison.predictions[k - 1]])
