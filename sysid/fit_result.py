@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from .covariance import effective_samples, hac_meat, whitened_scores
-from .metrics import WhitenessTest, whiteness
+from .metrics import WhitenessTest, _check_whiteness, _ljung_box, whiteness
 from .params import PARAM_NAMES, Params
 from .simulate import plant_output_matrix, simulate
 
@@ -325,13 +325,48 @@ array, so that no more than a chunk of the simulation's intermediates is ever fo
 every chunk has one length: one compile). ZOH chunking is exact up to rounding (~1e-15)."""
 
 
+def _scores(measured: np.ndarray, states: np.ndarray, row: np.ndarray, chunk: int
+            ) -> tuple[float, WhitenessTest]:
+    """FIT % and residual whiteness (lags min(25, N − 3)) of the output ``row`` (n,) of
+    ``states`` (N, n) against ``measured`` (N,), from the residual formed ``chunk`` samples at
+    a time (two passes: its sums, then its lag products about its mean): no (N,) array."""
+    samples = len(measured)
+    lags = min(25, samples - 3)
+    _check_whiteness(samples, lags, 0.01)
+    spans = [(a, min(a + chunk, samples)) for a in range(0, samples, chunk)]
+
+    def residual(a, b):
+        return measured[a:b] - states[a:b] @ row
+
+    mean = measured.mean()
+    spread = np.float64(sum(float(np.sum((measured[a:b] - mean) ** 2)) for a, b in spans))
+    error, total = np.float64(0.0), 0.0
+    for a, b in spans:
+        e = residual(a, b)
+        error += e @ e
+        total += float(np.sum(e))
+    if not math.isfinite(error):
+        raise ValueError("residual contains NaN or inf")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fit = float(100.0 * (1.0 - np.sqrt(error) / np.sqrt(spread)))
+    centre = total / samples
+    products = np.zeros(lags + 1)
+    for a, b in spans:  # each piece with the lags that reach past its end
+        e = residual(a, min(b + lags, samples)) - centre
+        for k in range(lags + 1):
+            count = max(0, min(b - a, len(e) - k))
+            products[k] += float(e[:count] @ e[k:k + count])
+    return fit, _ljung_box(products, samples)
+
+
 def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
     """Simulate one record from ``x0``; its states (N, n), FIT % and residual whiteness per
     measured channel. ``u`` (N,) [V]; ``y`` the measured channels, (m, N) or m arrays (N,).
 
     With ``"zoh"`` a record longer than :data:`FREE_RUN_CHUNK` is simulated in chunks of
-    that many samples, each carrying the state on (the delay applied across the chunks), and
-    the channels are scored one at a time: beyond the states, the peak is two (N,) arrays."""
+    that many samples, each carrying the state on (the delay applied across the chunks); each
+    channel is scored piece by piece (:func:`_scores`), so beyond the states (N, n) no array
+    of the record's length is formed."""
     u = np.asarray(u, dtype=float)
     samples = u.shape[0]
     chunk = FREE_RUN_CHUNK if method == "zoh" and samples > FREE_RUN_CHUNK else samples
@@ -355,10 +390,6 @@ def free_run(params, u, y, dt, x0, method, coulomb_smoothing, plant):
     rows = np.asarray(plant_output_matrix(plant, params))
     fits, white = {}, {}
     for i, c in enumerate(plant.measured):
-        measured = np.asarray(y[i], dtype=float)
-        fitted = states @ rows[plant.output_names.index(c)]  # on the host, one channel
-        fits[c] = _fit_percent(measured, fitted)
-        residual = np.subtract(measured, fitted, out=fitted)
-        white[c] = whiteness(residual, lags=min(25, len(measured) - 3))
-        del fitted, residual
+        fits[c], white[c] = _scores(np.asarray(y[i], dtype=float), states,
+                                    rows[plant.output_names.index(c)], FREE_RUN_CHUNK)
     return states, fits, white

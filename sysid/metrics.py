@@ -60,17 +60,29 @@ def whiteness(residual: ArrayLike, *, lags: int = 25, alpha: float = 0.01) -> Wh
     if e.ndim != 1:
         raise ValueError(f"residual must be one record of shape (N,), got shape {e.shape}")
     n = e.size
-    if not 1 <= lags < n - 1:
-        raise ValueError(f"lags must be between 1 and N - 2 = {n - 2}, got {lags}")
-    if not 0 < alpha < 1:
-        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    _check_whiteness(n, lags, alpha)
     if not np.all(np.isfinite(e)):
         raise ValueError("residual contains NaN or inf")
     e = e - e.mean()
-    energy = float(e @ e)
+    return _ljung_box(np.array([float(e[: n - k] @ e[k:]) for k in range(lags + 1)]), n,
+                     alpha=alpha)
+
+
+def _check_whiteness(samples: int, lags: int, alpha: float) -> None:
+    """Raise ValueError unless :func:`whiteness` can test ``samples`` with ``lags``, ``alpha``."""
+    if not 1 <= lags < samples - 1:
+        raise ValueError(f"lags must be between 1 and N - 2 = {samples - 2}, got {lags}")
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+
+
+def _ljung_box(products: np.ndarray, samples: int, *, alpha: float = 0.01) -> WhitenessTest:
+    """:func:`whiteness` from the lag products Σ_i e_i e_{i+k}, k = 0…lags (lags+1,), of a
+    centred residual e of ``samples`` samples (for a residual formed piece by piece)."""
+    energy, lags, n = float(products[0]), len(products) - 1, samples
     if energy == 0.0:
         raise ValueError("residual is constant: whiteness is undefined")
-    r = np.array([float(e[: n - k] @ e[k:]) / energy for k in range(lags + 1)])
+    r = np.asarray(products, dtype=float) / energy
     q = n * (n + 2) * float(np.sum(r[1:] ** 2 / (n - np.arange(1, lags + 1))))
     p = float(scipy.special.chdtrc(lags, q))  # chi2(lags).sf(q)
     bound = float(scipy.special.ndtri(1 - alpha / 2)) / math.sqrt(n)

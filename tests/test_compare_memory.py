@@ -1,0 +1,72 @@
+"""Audit 2, BIG02: a long record is scored by :func:`sysid.fit_result.free_run` in fixed
+chunks carrying the state, equal to the one-shot simulation, in memory linear in N with a
+small constant (the states and a few (N,) arrays)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+import sysid
+from sysid import fit_result
+from sysid.metrics import whiteness
+from sysid.plants import get_plant
+
+
+def _record(samples: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.choice([-1.0, 1.0], samples // 50 + 1), 50)[:samples]
+    return u, 0.05 * rng.normal(size=(2, samples))
+
+
+def test_a_record_simulated_in_chunks_equals_the_one_shot_simulation(monkeypatch):
+    plant = get_plant(None)
+    params = sysid.NAMED_SETS["quanser2010"].replace(delay=3, u0=0.05)
+    u, noise = _record(1000)
+    x0 = np.array([0.01, -0.002, 0.1, 0.0])
+    direct = sysid.simulate(params, u, dt=0.002, x0=x0)  # the delay applied by simulate
+    y = np.asarray(direct.y)[:, :2].T + noise
+    monkeypatch.setattr(fit_result, "FREE_RUN_CHUNK", 96)  # 11 chunks, the last one short
+    states, fits, white = fit_result.free_run(params, u, y, 0.002, x0, "zoh",
+                                              sysid.COULOMB_SMOOTHING, plant)
+    assert states.shape == (1000, 4)
+    np.testing.assert_allclose(states, np.asarray(direct.x), rtol=0, atol=1e-12)
+    fitted = np.asarray(direct.y)[:, :2]
+    for i, channel in enumerate(("theta", "alpha")):
+        spread = np.linalg.norm(y[i] - y[i].mean())
+        expected = 100 * (1 - np.linalg.norm(y[i] - fitted[:, i]) / spread)
+        assert abs(fits[channel] - expected) < 1e-9
+        assert abs(white[channel].statistic
+                   - whiteness(y[i] - fitted[:, i], lags=25).statistic) < 1e-8
+
+
+_CHILD = textwrap.dedent("""
+    import resource, sys
+    import numpy as np
+    import sysid
+    from sysid.fit_result import free_run
+    from sysid.plants import get_plant
+    plant, params = get_plant(None), sysid.NAMED_SETS["quanser2010"]
+    peaks = []
+    for samples in (100_000, 2_100_000):
+        u = np.sign(np.sin(np.linspace(0.0, 300.0, samples)))  # one (N,) temporary
+        y = np.empty((2, samples))
+        np.sin(u, out=y[0])
+        np.cos(u, out=y[1])
+        free_run(params, u, y, 0.002, np.zeros(4), "zoh", sysid.COULOMB_SMOOTHING, plant)
+        del u, y
+        peaks.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    print((peaks[1] - peaks[0]) / 2_000_000)
+""")
+
+
+def test_a_long_record_is_scored_in_a_few_float64_per_sample():
+    child = subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True,
+                           check=True, timeout=600)
+    per_sample = float(child.stdout.split()[-1])
+    # the inputs u and y (24 B) and the states (32 B), and some 15 MB of the allocator's over
+    # the 2e6 samples: 73 B measured; the one-shot simulation with (N,) residuals: 97 B
+    assert per_sample < 85, per_sample
