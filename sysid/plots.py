@@ -65,18 +65,38 @@ many bins (a figure is some 500 pixels wide: it looks the same, and a 1e7-sample
 kilobytes to draw instead of gigabytes)."""
 
 
-def _envelope(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(t, y)`` as drawn: unchanged up to 2·:data:`PLOT_BINS` points, else each bin's
-    minimum and maximum at its first time."""
-    if len(y) <= 2 * PLOT_BINS:
-        return t, y
-    starts = np.linspace(0, len(y), PLOT_BINS, endpoint=False).astype(int)
-    low, high = np.minimum.reduceat(y, starts), np.maximum.reduceat(y, starts)
+_BINS_PER_PIECE = 100
+"""Bins of an envelope formed at a time: a line is computed piece by piece, never whole."""
+
+
+def _envelope(t: np.ndarray, piece) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` as drawn, for the line y (N,) given by ``piece(a, b)`` = y[a:b]: unchanged
+    up to 2·:data:`PLOT_BINS` points, else each bin's minimum and maximum at its first time,
+    from pieces of :data:`_BINS_PER_PIECE` bins (a 1e7-sample log's lines are never formed
+    whole: each would be 80 MB)."""
+    n = len(t)
+    if n <= 2 * PLOT_BINS:
+        return t, piece(0, n)
+    starts = np.linspace(0, n, PLOT_BINS, endpoint=False).astype(int)
+    edges = np.append(starts, n)
+    low, high = np.empty(PLOT_BINS), np.empty(PLOT_BINS)
+    for i in range(0, PLOT_BINS, _BINS_PER_PIECE):
+        j = min(i + _BINS_PER_PIECE, PLOT_BINS)
+        y, bins = piece(edges[i], edges[j]), starts[i:j] - starts[i]
+        low[i:j], high[i:j] = np.minimum.reduceat(y, bins), np.maximum.reduceat(y, bins)
     return np.repeat(t[starts], 2), np.column_stack([low, high]).ravel()
 
 
-def _line(ax, t, y, *args, **kwargs):
-    ax.plot(*_envelope(t, np.asarray(y)), *args, **kwargs)
+def _line(ax, t, piece, *args, **kwargs):
+    """Draw the line ``piece(a, b)`` = y[a:b] over ``t`` (its :func:`_envelope`)."""
+    ax.plot(*_envelope(t, piece), *args, **kwargs)
+
+
+def _degrees(column: np.ndarray, minus: np.ndarray | None = None):
+    """The line ``column`` [rad] in degrees, less ``minus`` [rad] in degrees, piece by piece."""
+    if minus is None:
+        return lambda a, b: np.degrees(column[a:b])
+    return lambda a, b: np.degrees(column[a:b]) - np.degrees(minus[a:b])
 
 
 def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None = None,
@@ -97,26 +117,26 @@ def plot_fit(records, predictions, path: str | os.PathLike, *, title: str | None
     for k, (record, x) in enumerate(zip(records, predictions, strict=True)):
         t = np.asarray(record.t)
         x = np.asarray(x)
-        theta, alpha = np.degrees(np.asarray(record.theta)), np.degrees(np.asarray(record.alpha))
+        theta, alpha = np.asarray(record.theta), np.asarray(record.alpha)
         ax_theta, ax_alpha, ax_res = axes[:, k]
-        _line(ax_theta, t, theta, color="0.6", label="measured")
-        _line(ax_theta, t, np.degrees(x[:, 0]), "--", label=label)
+        _line(ax_theta, t, _degrees(theta), color="0.6", label="measured")
+        _line(ax_theta, t, _degrees(x[:, 0]), "--", label=label)
         ax_theta.set_ylabel("hub θ [deg]")
         ax_theta.legend(loc="best")
-        _line(ax_alpha, t, alpha, color="0.6", label="measured")
-        _line(ax_alpha, t, np.degrees(x[:, 1]), "--", color="tab:red", label=label)
+        _line(ax_alpha, t, _degrees(alpha), color="0.6", label="measured")
+        _line(ax_alpha, t, _degrees(x[:, 1]), "--", color="tab:red", label=label)
         ax_alpha.set_ylabel("deflection α [deg]")
-        _line(ax_res, t, theta - np.degrees(x[:, 0]), label="θ residual")
-        _line(ax_res, t, alpha - np.degrees(x[:, 1]), color="tab:red", label="α residual")
+        _line(ax_res, t, _degrees(theta, x[:, 0]), label="θ residual")
+        _line(ax_res, t, _degrees(alpha, x[:, 1]), color="tab:red", label="α residual")
         if also is not None:
             other_label, others = also
             other = np.asarray(others[k])
-            _line(ax_theta, t, np.degrees(other[:, 0]), ":", color="k", label=other_label)
-            _line(ax_alpha, t, np.degrees(other[:, 1]), ":", color="k", label=other_label)
-            _line(ax_res, t, theta - np.degrees(other[:, 0]), ":", color="tab:blue",
-                        label=f"θ residual, {other_label}")
-            _line(ax_res, t, alpha - np.degrees(other[:, 1]), ":", color="tab:red",
-                        label=f"α residual, {other_label}")
+            _line(ax_theta, t, _degrees(other[:, 0]), ":", color="k", label=other_label)
+            _line(ax_alpha, t, _degrees(other[:, 1]), ":", color="k", label=other_label)
+            _line(ax_res, t, _degrees(theta, other[:, 0]), ":", color="tab:blue",
+                  label=f"θ residual, {other_label}")
+            _line(ax_res, t, _degrees(alpha, other[:, 1]), ":", color="tab:red",
+                  label=f"α residual, {other_label}")
             ax_theta.legend(loc="best")
             ax_alpha.legend(loc="best")
         ax_res.set_ylabel("residual [deg]")

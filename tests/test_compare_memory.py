@@ -70,3 +70,29 @@ def test_a_long_record_is_scored_in_a_few_float64_per_sample():
     # the inputs u and y (24 B) and the states (32 B), and some 15 MB of the allocator's over
     # the 2e6 samples: 73 B measured; the one-shot simulation with (N,) residuals: 97 B
     assert per_sample < 85, per_sample
+
+
+def test_the_figure_outputs_are_written_over_the_states_piece_by_piece(monkeypatch):
+    from sysid.cli import compare as command
+
+    states = np.random.default_rng(1).normal(size=(1001, 4))
+    rows = np.array([[1.0, 0.0, 0.0, 0.0], [0.3, -1.0, 0.0, 0.5]])
+    expected = states @ rows.T
+    monkeypatch.setattr(command, "_ROWS_PER_PIECE", 64)  # 16 pieces, the last one short
+    outputs = command._outputs_over(states, rows)
+    assert outputs.shape == (1001, 2)
+    np.testing.assert_allclose(outputs, expected, rtol=1e-15, atol=1e-15)
+    assert np.shares_memory(outputs, states)  # no second (N, ·) array
+
+
+def test_a_long_line_is_drawn_as_the_envelope_of_the_whole_line(monkeypatch):
+    from sysid import plots
+
+    t = 0.002 * np.arange(50_001)
+    y = np.cumsum(np.random.default_rng(2).normal(size=t.size))
+    starts = np.linspace(0, t.size, plots.PLOT_BINS, endpoint=False).astype(int)
+    monkeypatch.setattr(plots, "_BINS_PER_PIECE", 7)
+    drawn_t, drawn_y = plots._envelope(t, lambda a, b: y[a:b])
+    np.testing.assert_array_equal(drawn_t, np.repeat(t[starts], 2))
+    np.testing.assert_array_equal(drawn_y[0::2], np.minimum.reduceat(y, starts))
+    np.testing.assert_array_equal(drawn_y[1::2], np.maximum.reduceat(y, starts))

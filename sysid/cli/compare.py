@@ -90,6 +90,24 @@ def _predictor_gain(path: str, plant) -> np.ndarray:
         raise CommandError(f"--predictor {path}: key 'predictor_gain': {err}") from None
 
 
+_ROWS_PER_PIECE = 1 << 17
+
+
+def _outputs_over(states: np.ndarray, output_rows: np.ndarray) -> np.ndarray:
+    """The outputs ``states`` @ ``output_rows``.T (N, m) of states (N, n), written piece by
+    piece over the front of the states' own buffer when m ≤ n (which consumes them; each
+    piece is read before anything at or past it is written), else a new array."""
+    samples, size = states.shape
+    width = output_rows.shape[0]
+    if width > size or not (states.flags.c_contiguous and states.flags.writeable):
+        return states @ output_rows.T
+    flat = states.reshape(-1)  # a view: row r is flat[r·n:(r + 1)·n]
+    for a in range(0, samples, _ROWS_PER_PIECE):
+        b = min(a + _ROWS_PER_PIECE, samples)
+        flat[width * a:width * b] = (states[a:b] @ output_rows.T).ravel()
+    return flat[:width * samples].reshape(samples, width)
+
+
 def run(args: argparse.Namespace) -> int:
     model = read_model(args.params, args.set, plant=args.plant, method=args.method)
     params, label, plant, method = model.params, model.label, model.plant, model.method
@@ -168,8 +186,8 @@ def run(args: argparse.Namespace) -> int:
                 entry["prediction_x0"] = [float(v) for v in comparison.prediction_x0[k]]
     rows = [plant.output_names.index(c) for c in plant.measured]
     measured_outputs = np.asarray(plant_output_matrix(plant, params))[rows]  # (m, n)
-    # each record's states (N, n) are let go once its measured outputs are formed: a
-    # 1e7-sample log's are 320 MB, and its figure needs the outputs (N, m) only
+    # the figures need each record's measured outputs (N, m) only: they are written over
+    # its states (N, n), which nothing else here needs (a 1e7-sample log's are 320 MB)
     states = list(comparison.states)
     comparison = comparison._replace(states=None)
 
@@ -178,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
 
         (folder / "compare.json").write_text(json_text(document))
         for k, record in enumerate(records, start=1):
-            predicted = states[k - 1] @ measured_outputs.T  # on the host, as compare scores
+            predicted = _outputs_over(states[k - 1], measured_outputs)
             states[k - 1] = None
             also = None
             if predicting:
