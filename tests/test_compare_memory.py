@@ -79,10 +79,16 @@ def test_the_figure_outputs_are_written_over_the_states_piece_by_piece(monkeypat
     rows = np.array([[1.0, 0.0, 0.0, 0.0], [0.3, -1.0, 0.0, 0.5]])
     expected = states @ rows.T
     monkeypatch.setattr(command, "_ROWS_PER_PIECE", 64)  # 16 pieces, the last one short
-    outputs = command._outputs_over(states, rows)
-    assert outputs.shape == (1001, 2)
+    kept = states.copy()
+    held = [kept, kept[:, :1]]  # a view shares the buffer: it cannot be shrunk
+    outputs = command._outputs_over(held, 0, rows)
+    assert held[0] is None and np.shares_memory(outputs, kept)
     np.testing.assert_allclose(outputs, expected, rtol=1e-15, atol=1e-15)
-    assert np.shares_memory(outputs, states)  # no second (N, ·) array
+    listed = [states]
+    del states  # the list holds the only reference: the buffer shrinks to the outputs
+    outputs = command._outputs_over(listed, 0, rows)
+    assert listed == [None] and outputs.shape == (1001, 2) and outputs.flags.owndata
+    np.testing.assert_allclose(outputs, expected, rtol=1e-15, atol=1e-15)
 
 
 def test_a_long_line_is_drawn_as_the_envelope_of_the_whole_line(monkeypatch):

@@ -93,19 +93,26 @@ def _predictor_gain(path: str, plant) -> np.ndarray:
 _ROWS_PER_PIECE = 1 << 17
 
 
-def _outputs_over(states: np.ndarray, output_rows: np.ndarray) -> np.ndarray:
-    """The outputs ``states`` @ ``output_rows``.T (N, m) of states (N, n), written piece by
-    piece over the front of the states' own buffer when m ≤ n (which consumes them; each
-    piece is read before anything at or past it is written), else a new array."""
-    samples, size = states.shape
+def _outputs_over(states: list, index: int, output_rows: np.ndarray) -> np.ndarray:
+    """The outputs x @ ``output_rows``.T (N, m) of the states x = ``states[index]`` (N, n),
+    which it takes out of the list (setting None) and consumes: when m ≤ n they are written
+    piece by piece over the front of the states' own buffer (each piece read before anything
+    at or past it is written), whose tail is then given back unless another array shares it."""
+    x, states[index] = states[index], None
+    samples, size = x.shape
     width = output_rows.shape[0]
-    if width > size or not (states.flags.c_contiguous and states.flags.writeable):
-        return states @ output_rows.T
-    flat = states.reshape(-1)  # a view: row r is flat[r·n:(r + 1)·n]
+    if width > size or not (x.flags.c_contiguous and x.flags.writeable and x.flags.owndata):
+        return x @ output_rows.T
+    flat = x.reshape(-1)  # a view: row r is flat[r·n:(r + 1)·n]
     for a in range(0, samples, _ROWS_PER_PIECE):
         b = min(a + _ROWS_PER_PIECE, samples)
-        flat[width * a:width * b] = (states[a:b] @ output_rows.T).ravel()
-    return flat[:width * samples].reshape(samples, width)
+        flat[width * a:width * b] = (x[a:b] @ output_rows.T).ravel()
+    del flat
+    try:  # the buffer's first N·m values, in C order, are the outputs
+        x.resize((samples, width), refcheck=True)
+    except ValueError:  # another reference to the states: leave the buffer whole
+        return x.reshape(-1)[:width * samples].reshape(samples, width)
+    return x
 
 
 def run(args: argparse.Namespace) -> int:
@@ -196,8 +203,7 @@ def run(args: argparse.Namespace) -> int:
 
         (folder / "compare.json").write_text(json_text(document))
         for k, record in enumerate(records, start=1):
-            predicted = _outputs_over(states[k - 1], measured_outputs)
-            states[k - 1] = None
+            predicted = _outputs_over(states, k - 1, measured_outputs)
             also = None
             if predicting:
                 also = (f"{int(horizon)} steps ahead", [comparison.predictions[k - 1]])
