@@ -44,14 +44,16 @@ def test_a_record_simulated_in_chunks_equals_the_one_shot_simulation(monkeypatch
 
 
 _CHILD = textwrap.dedent("""
-    import resource, sys
+    import resource
+    import jax
+    jax.config.update("jax_enable_x64", True)
     import numpy as np
     import sysid
     from sysid.fit_result import free_run
     from sysid.plants import get_plant
     plant, params = get_plant(None), sysid.NAMED_SETS["quanser2010"]
     peaks = []
-    for samples in (100_000, 2_100_000):
+    for samples in (300_000, 2_300_000):  # both in chunks: one compile, in the first
         u = np.sign(np.sin(np.linspace(0.0, 300.0, samples)))  # one (N,) temporary
         y = np.empty((2, samples))
         np.sin(u, out=y[0])
@@ -67,9 +69,9 @@ def test_a_long_record_is_scored_in_a_few_float64_per_sample():
     child = subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True,
                            check=True, timeout=600)
     per_sample = float(child.stdout.split()[-1])
-    # the inputs u and y (24 B) and the states (32 B), and some 15 MB of the allocator's over
-    # the 2e6 samples: 73 B measured; the one-shot simulation with (N,) residuals: 97 B
-    assert per_sample < 85, per_sample
+    # the inputs u and y (24 B) and the states (32 B): 61 B measured; the one-shot simulation
+    # scored with (N,) outputs and residuals (before audit 2, BIG02): 120 B
+    assert per_sample < 80, per_sample
 
 
 def test_the_figure_outputs_are_written_over_the_states_piece_by_piece(monkeypatch):
