@@ -13,6 +13,7 @@ import numpy as np
 import sysid
 
 from ..prediction import check_horizon, check_predictor_gain, check_predictor_stable
+from ..simulate import plant_output_matrix
 from ._common import (
     CommandError,
     add_data_argument,
@@ -87,6 +88,31 @@ def _predictor_gain(path: str, plant) -> np.ndarray:
         return check_predictor_gain(gain, plant)
     except sysid.ArgumentError as err:
         raise CommandError(f"--predictor {path}: key 'predictor_gain': {err}") from None
+
+
+_ROWS_PER_PIECE = 1 << 17
+
+
+def _outputs_over(states: list, index: int, output_rows: np.ndarray) -> np.ndarray:
+    """The outputs x @ ``output_rows``.T (N, m) of the states x = ``states[index]`` (N, n),
+    which it takes out of the list (setting None) and consumes: when m ≤ n they are written
+    piece by piece over the front of the states' own buffer (each piece read before anything
+    at or past it is written), whose tail is then given back unless another array shares it."""
+    x, states[index] = states[index], None
+    samples, size = x.shape
+    width = output_rows.shape[0]
+    if width > size or not (x.flags.c_contiguous and x.flags.writeable and x.flags.owndata):
+        return x @ output_rows.T
+    flat = x.reshape(-1)  # a view: row r is flat[r·n:(r + 1)·n]
+    for a in range(0, samples, _ROWS_PER_PIECE):
+        b = min(a + _ROWS_PER_PIECE, samples)
+        flat[width * a:width * b] = (x[a:b] @ output_rows.T).ravel()
+    del flat
+    try:  # the buffer's first N·m values, in C order, are the outputs
+        x.resize((samples, width), refcheck=True)
+    except ValueError:  # another reference to the states: leave the buffer whole
+        return x.reshape(-1)[:width * samples].reshape(samples, width)
+    return x
 
 
 def run(args: argparse.Namespace) -> int:
@@ -166,14 +192,18 @@ def run(args: argparse.Namespace) -> int:
             if comparison.prediction_x0 is not None:  # the start the PEM criterion gives
                 entry["prediction_x0"] = [float(v) for v in comparison.prediction_x0[k]]
     rows = [plant.output_names.index(c) for c in plant.measured]
+    measured_outputs = np.asarray(plant_output_matrix(plant, params))[rows]  # (m, n)
+    # the figures need each record's measured outputs (N, m) only: they are written over
+    # its states (N, n), which nothing else here needs (a 1e7-sample log's are 320 MB)
+    states = list(comparison.states)
+    comparison = comparison._replace(states=None)
 
     def fill(folder: Path) -> None:
         from ..plots import plot_fit
 
         (folder / "compare.json").write_text(json_text(document))
-        for k, (record, states) in enumerate(zip(records, comparison.states, strict=True),
-                                             start=1):
-            predicted = np.asarray(plant.outputs(params, states))[:, rows]
+        for k, record in enumerate(records, start=1):
+            predicted = _outputs_over(states, k - 1, measured_outputs)
             also = None
             if predicting:
                 also = (f"{int(horizon)} steps ahead", [comparison.predictions[k - 1]])
