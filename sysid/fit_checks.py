@@ -353,6 +353,9 @@ def suspect_reasons(result: FitResult, init: Params, experiments: Any, *,
     :class:`FitResult`. The periods counted are those of the plant's slowest oscillatory
     pole pair (the arm mode)."""
     reasons = []
+    if result.free and not result.converged:
+        reasons.append(f"Levenberg-Marquardt did not converge in {result.iterations} "
+                       "iterations")
     what = "one-step prediction FIT" if result.criterion == "pem" else "FIT"
     for i, fits in enumerate(result.criterion_fit_percent):
         for channel, value in fits.items():

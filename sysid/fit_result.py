@@ -58,8 +58,10 @@ class FitResult(NamedTuple):
     (:attr:`criterion_fit_percent`) below ``min_fit_percent`` on some record, a free
     parameter outside its documented physical range (:data:`~sysid.params.PARAM_RANGES`),
     one that moved more than :data:`~sysid.fit_checks.SUSPECT_FACTOR` times from its
-    start, or a record spanning fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of
-    the fitted arm mode. A suspect fit "converged" to something the data do not support; do
+    start, a record spanning fewer than :data:`~sysid.fit_checks.MIN_PERIODS` periods of
+    the fitted arm mode, a physical relation the plant declares (:meth:`Plant.consistency`)
+    broken, starts that reached other optima at similar losses, or Levenberg–Marquardt
+    stopping before it converged. A suspect fit "converged" to something the data do not support; do
     not use its parameters without looking.
 
     ``ci_method`` is the covariance the intervals come from (``"white"`` or ``"hac"``:

@@ -2,6 +2,7 @@
 command that reads a params file), and no failure exits 0 (exit status 3 with a "verdict"
 and its "reasons", no NaN printed or saved)."""
 
+import dataclasses
 import functools
 import json
 
@@ -214,6 +215,42 @@ def test_a_nonlinear_fit_writes_its_structure_and_the_next_command_uses_it(tmp_p
                      str(tmp_path / f"{tag}.csv")]) == 0
         tables.append(np.loadtxt(tmp_path / f"{tag}.csv", delimiter=",", skiprows=1))
     assert np.array_equal(tables[0], tables[1])
+    # a refit from the fit's params.json fits the nonlinear model again (Tc is free in it
+    # only there), without a --method; --method zoh is honoured with one warning line
+    again = tmp_path / "again"
+    status, printed, err = _run(capsys, ["fit", str(files / "log.csv"), "--init",
+                                         str(out / "params.json"), "--free", "Ks,Jl,Tc",
+                                         "--starts", "1", "--out", str(again)])
+    assert status in (0, 3) and "(ode)" in printed and "warning: --method" not in err
+    assert sysid.read_params(again / "params.json", ranges=False)[1].method == "ode"
+    status, _, err = _run(capsys, ["fit", str(files / "log.csv"), "--init",
+                                   str(out / "params.json"), "--method", "zoh", "--free",
+                                   "Ks,Jl", "--starts", "1", "--out", str(tmp_path / "zoh")])
+    assert [line for line in err.splitlines() if line.startswith("warning: --method zoh")]
+
+
+def test_an_unconverged_fit_is_suspect_in_the_api_too(files):
+    log = sysid.load_experiment(files / "log.csv")
+    result = sysid.fit(log, NOMINAL.replace(Ks=1.5), max_iterations=1, starts=1)
+    assert not result.converged and result.verdict == "suspect"
+    assert any("did not converge" in r for r in result.suspect_reasons)
+
+
+def test_a_select_whose_chosen_fit_is_suspect_exits_3(tmp_path, files, capsys):
+    # the angles scaled by 20 (a unit error): the fit reproduces them with Kt 20x and Km
+    # 1/20x, so the chosen fit breaks the DC motor's Kt = Km and select must not exit 0
+    log = sysid.load_experiment(files / "log.csv")
+    scaled = tmp_path / "scaled.csv"
+    sysid.save_experiment(dataclasses.replace(log, theta=log.theta * 20, alpha=log.alpha * 20,
+                                              metadata={}), scaled)
+    out = tmp_path / "sel"
+    status, printed, _ = _run(capsys, [
+        "select", f"{scaled}@0:0.6", "--validate", f"{scaled}@0.6:", "--init", "quanser2010",
+        "--candidates", "flexjoint free=Ks,Jl,Km,Kt", "--no-cross-check", "--starts", "1",
+        "--out", str(out)])
+    document = _no_nan((out / "select.json").read_text())
+    assert status == 3 and document["verdict"] == "suspect"
+    assert any("Kt/Km" in r for r in document["reasons"]) and "exit status 3" in printed
 
 
 def test_a_fit_that_did_not_converge_exits_3(tmp_path, files, capsys, monkeypatch):

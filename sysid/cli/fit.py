@@ -29,10 +29,10 @@ from ._common import (
     fit_cells,
     json_text,
     max_samples,
-    parameters,
     plan_folder,
     preload_plotting,
     read_logs,
+    read_model,
     warn_reversed_deflections,
 )
 
@@ -55,8 +55,10 @@ def register(commands) -> None:
     fit.add_argument("--tie", action="append", default=[], metavar="NAME=FREE[,NAME=FREE]",
                      help="make a parameter equal a free one throughout the fit, e.g. Kt=Km "
                      "(one unknown for both)")
-    fit.add_argument("--method", choices=METHODS, default="zoh",
-                     help="zoh (default): linear model; ode: nonlinear model (gravity, friction)")
+    fit.add_argument("--method", choices=METHODS, default=None,
+                     help="zoh: linear model; ode: nonlinear model (gravity, friction); "
+                     "default: the method a params.json given as --init was fitted with, "
+                     "else zoh")
     fit.add_argument("--bounds", metavar="NAME=LO:HI[,NAME=LO:HI]",
                      help="bounds on free parameters in SI (either side may be empty), "
                      "e.g. Ks=0.5:3,Jl=:0.01")
@@ -96,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.min_fit) and args.min_fit <= 100):
         raise CommandError(f"--min-fit must be a FIT percentage <= 100, got {args.min_fit:g}")
     check_starts(args.starts)
-    params, label, plant = parameters(args.init, args.set, flag="--init", plant=args.plant)
+    model = read_model(args.init, args.set, flag="--init", plant=args.plant, method=args.method)
+    params, label, plant = model.params, model.label, model.plant
+    args.method = model.method
     free = tuple(name.strip() for name in args.free.split(",") if name.strip())
     unknown = [name for name in free if name not in sysid.PARAM_NAMES]
     if unknown or not free:
@@ -168,21 +172,11 @@ def run(args: argparse.Namespace) -> int:
     _write_fit(target, result, records, checks, comparison, validation, args, title=label,
                plant=plant)
     print(f"wrote {args.out}/result.json, params.json and fit.png")
-    reasons = _suspect_reasons(result)
+    reasons = list(result.suspect_reasons)
     if reasons:
         print(f"verdict: SUSPECT ({'; '.join(reasons)}); exit status {SUSPECT_STATUS}")
         return SUSPECT_STATUS
     return 0
-
-
-def _suspect_reasons(result) -> list[str]:
-    """Why the fit is suspect: the result's own reasons and, where it stopped before
-    converging, that (exit status 3 either way)."""
-    reasons = list(result.suspect_reasons)
-    if not result.converged:
-        reasons.append(f"Levenberg-Marquardt did not converge in {result.iterations} "
-                       "iterations")
-    return reasons
 
 
 def structure_of(result, args) -> sysid.ModelStructure:
@@ -331,11 +325,9 @@ def _write_fit(target, result, records, checks, comparison, validation, args, *,
     """Write the three files into a fresh folder beside ``--out``, then swap it in."""
     from ..plots import plot_fit
 
-    reasons = _suspect_reasons(result)
     structure = structure_of(result, args)
     document = {
         **result.to_dict(),
-        "verdict": "suspect" if reasons else "ok", "suspect_reasons": reasons,
         "structure": structure.to_dict(),
         "validation_fit_percent": validation,
         "validation_fit_percent_per_log": (None if comparison is None

@@ -14,6 +14,7 @@ import sysid
 
 from ..select import CRITERIA, DEFAULT_FIT_MARGIN, Candidate, check_candidates
 from ._common import (
+    SUSPECT_STATUS,
     CommandError,
     add_data_argument,
     add_log_arguments,
@@ -103,7 +104,20 @@ def run(args: argparse.Namespace) -> int:
     print(selection_table(selection))
     _write(target, selection, records, checks, args, title=label)
     print(f"wrote {args.out}/select.json, select.png and params.json")
+    reasons = _chosen_reasons(selection)
+    if reasons:
+        print(f"verdict: SUSPECT (the chosen candidate: {'; '.join(reasons)}); exit status "
+              f"{SUSPECT_STATUS}")
+        return SUSPECT_STATUS
     return 0
+
+
+def _chosen_reasons(selection: sysid.Selection) -> list[str]:
+    """Why the chosen candidate's fit is not to be trusted: its fit's suspect reasons (a
+    fit that did not converge among them) and what was found unphysical under it."""
+    best = selection.best
+    return [*best.fit.suspect_reasons,
+            *(r for r in best.unphysical if r not in best.fit.suspect_reasons)]
 
 
 def selection_table(selection: sysid.Selection) -> str:
@@ -152,7 +166,9 @@ def _write(target, selection, records, checks, args, *, title: str) -> None:
         plant=sysid.get_plant(best.candidate.plant).spec, method=best.method,
         coulomb_smoothing=sysid.COULOMB_SMOOTHING, delay=best.fit.params.delay,
         criterion=best.fit.criterion, free=tuple(best.candidate.free))
+    reasons = _chosen_reasons(selection)
     document = {**selection.to_dict(), "structure": structure.to_dict(),
+                "verdict": "suspect" if reasons else "ok", "reasons": reasons,
                 "data": list(args.data), "validate": list(args.validate),
                 "logs": [r.provenance() for r in records],
                 "validation_logs": [r.provenance() for r in checks],
