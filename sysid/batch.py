@@ -245,8 +245,9 @@ def fit_batch(
             better = pending & (trial_loss < loss)
             decrease = np.where(better, (loss - trial_loss) / np.maximum(loss, 1e-300), 0.0)
             moved = np.max(np.abs(trial - z), axis=1)
-            spread = 2 * trial_loss / max(rows - z.shape[1], 1)
-            gain = 2 * decrease * trial_loss / np.maximum(spread, 1e-300)
+            accepted = np.where(better, trial_loss, 0.0)  # a diverged trial's inf stays out
+            spread = 2 * accepted / max(rows - z.shape[1], 1)
+            gain = 2 * decrease * accepted / np.maximum(spread, 1e-300)
             done = better & ((decrease < tolerance) | (moved < math.sqrt(tolerance))
                              | ((gain > 0) & (gain < CHI2_GAIN)))
             z = np.where(better[:, None], trial, z)

@@ -205,16 +205,20 @@ def test_json_text_is_strict_and_says_why_a_value_is_null():
 def test_a_fit_with_an_unidentifiable_parameter_writes_strict_json(tmp_path, monkeypatch,
                                                                     capsys):
     """m acts only through gravity, which the horizontal rig lacks: its Jacobian column is
-    zero and the condition number infinite, once written as a bare ``Infinity``."""
+    zero and the condition number infinite, once written as a bare ``Infinity``. The seeded
+    starts end anywhere in m at the same loss, so the fit is suspect (exit status 3) and says
+    the answer hangs on the start."""
     monkeypatch.chdir(tmp_path)
     _small(tmp_path)
     assert main(["fit", "log.csv", "--init", "quanser2010", "--free", "Ks,Jl,m",
-                 "--out", "out"]) == 0
+                 "--out", "out"]) == 3
     capsys.readouterr()
     text = (tmp_path / "out" / "result.json").read_text()
     document = json.loads(text, parse_constant=lambda token: pytest.fail(f"bare {token}"))
     assert document["identifiability"]["condition_number"] is None
     assert document["non_finite"]["identifiability.condition_number"] == "inf"
+    assert document["verdict"] == "suspect"
+    assert any("hangs on the start" in r and "m " in r for r in document["suspect_reasons"])
 
 
 @pytest.fixture(scope="module")
