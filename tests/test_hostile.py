@@ -9,18 +9,16 @@ files above all. The case IDs are the audit's; the ones marked new are not in it
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import os
 import shutil
-import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal import assert_refused
 
-from sysid.cli import main
 from sysid.data import shipped_log
 
 PRBS = shipped_log("quanser2010_prbs.csv")
@@ -329,44 +327,11 @@ CASES: dict[str, tuple] = {
 }
 
 
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every entry under ``folder`` (hidden ones too): kind and content hash."""
-    entries: dict[str, tuple] = {}
-    for root, dirs, files in os.walk(folder):
-        for name in dirs + files:
-            path = Path(root) / name
-            rel = str(path.relative_to(folder))
-            mode = os.lstat(path).st_mode
-            if stat.S_ISLNK(mode):
-                entries[rel] = ("link", os.readlink(path))
-            elif stat.S_ISDIR(mode):
-                entries[rel] = ("folder",)
-            elif stat.S_ISREG(mode):
-                entries[rel] = ("file", hashlib.sha256(path.read_bytes()).hexdigest())
-            else:
-                entries[rel] = ("other", stat.S_IFMT(mode))
-    return entries
-
-
 @pytest.mark.parametrize("case", sorted(CASES), ids=lambda c: c.split(" ")[0])
 def test_hostile_input_is_refused_in_one_line_and_changes_nothing(case, tmp_path, capsys,
                                                                   monkeypatch):
     setup, argv, fragment = CASES[case]
-    folder = tmp_path / "case"
-    folder.mkdir()
-    setup(folder)
-    monkeypatch.chdir(folder)
-    before = snapshot(tmp_path)
-    status = main(list(argv))
-    err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if not line.startswith("  ")]  # fit progress
-    assert status == 2, err
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    assert lines[0].startswith("sysid"), lines[0]
-    assert ": error: " in lines[0]
-    assert fragment in lines[0], lines[0]
-    assert snapshot(tmp_path) == before
+    assert_refused(setup, argv, [fragment], tmp_path, capsys, monkeypatch)
 
 
 def test_the_catalogue_is_large_enough():

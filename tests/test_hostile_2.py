@@ -10,17 +10,15 @@ is never inflated) instead of allocating gigabytes. The case IDs are the audit's
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import os
-import stat
 import tracemalloc
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal import assert_refused
 
 import sysid
 from sysid import limits, tables
@@ -100,21 +98,7 @@ CASES: dict[str, tuple] = {
 def test_hostile_input_is_refused_in_one_line_and_changes_nothing(case, tmp_path, capsys,
                                                                   monkeypatch):
     setup, argv, fragments = CASES[case]
-    folder = tmp_path / "case"
-    folder.mkdir()
-    setup(folder)
-    monkeypatch.chdir(folder)
-    before = snapshot(tmp_path)
-    status = main(list(argv))
-    err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if not line.startswith("  ")]  # fit progress
-    assert status == 2, err
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    assert lines[0].startswith("sysid") and ": error: " in lines[0], lines[0]
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    assert snapshot(tmp_path) == before
+    assert_refused(setup, argv, fragments, tmp_path, capsys, monkeypatch)
 
 
 # --- the mechanisms behind the memory cases ---------------------------------------------------
@@ -243,23 +227,3 @@ def test_RS06_decimation_keeps_the_fit_unbiased_and_its_intervals_covering():
         low, high = fitted.ci95[name]
         assert low <= truth[name] <= high, (name, low, truth[name], high)
         assert math.isclose(float(getattr(fitted.params, name)), truth[name], rel_tol=2e-3)
-
-
-def snapshot(folder: Path) -> dict[str, tuple]:
-    """Every entry under ``folder`` (hidden ones too): kind and content hash (links are
-    not followed: /dev/zero is a link here)."""
-    entries: dict[str, tuple] = {}
-    for root, dirs, files in os.walk(folder):
-        for name in dirs + files:
-            path = Path(root) / name
-            rel = str(path.relative_to(folder))
-            mode = os.lstat(path).st_mode
-            if stat.S_ISLNK(mode):
-                entries[rel] = ("link", os.readlink(path))
-            elif stat.S_ISDIR(mode):
-                entries[rel] = ("folder",)
-            elif stat.S_ISREG(mode):
-                entries[rel] = ("file", hashlib.sha256(path.read_bytes()).hexdigest())
-            else:
-                entries[rel] = ("other", stat.S_IFMT(mode))
-    return entries
