@@ -189,6 +189,16 @@ def test_a_killed_swap_leaves_the_previous_or_the_new_output(seed, tmp_path, swa
 
 @pytest.mark.parametrize("step", ["exchanged", "old-moved", "installed"])
 def test_a_signal_during_the_swap_arrives_once_it_is_complete(step, tmp_path, monkeypatch):
+    # Python's own Ctrl-C handler, whatever this process inherited (a job started in the
+    # background by a shell ignores SIGINT, and the deferred signal is then rightly dropped)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _signal_during_the_swap(step, tmp_path, monkeypatch)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _signal_during_the_swap(step, tmp_path, monkeypatch):
     if step != "exchanged":
         real = outputs._rename2
         monkeypatch.setattr(outputs, "_rename2", lambda source, target, flags: (
