@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_hostile import _small, snapshot
+from refusal import snapshot
+from test_hostile import _small
 
 import sysid
 from sysid import control, outputs
