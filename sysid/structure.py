@@ -70,6 +70,16 @@ class ModelStructure:
                 "ties": dict(self.ties)}
 
     @classmethod
+    def of_fit(cls, result, *, method: str, ties: Mapping[str, str] | None = None,
+               coulomb_smoothing: float = COULOMB_SMOOTHING) -> ModelStructure:
+        """The structure a :class:`~sysid.FitResult` was fitted with: its plant, delay,
+        criterion and free set, with the ``method`` and ``ties`` (follower → leader) the fit
+        was given."""
+        return cls(plant=result.plant, method=method, coulomb_smoothing=coulomb_smoothing,
+                   delay=int(result.params.delay), criterion=result.criterion,
+                   free=tuple(result.free), ties=tuple(sorted((ties or {}).items())))
+
+    @classmethod
     def from_dict(cls, document: Mapping[str, Any], *, source: str = "structure"
                   ) -> ModelStructure:
         """The structure of a ``"structure"`` JSON object (:meth:`to_dict`'s keys, each

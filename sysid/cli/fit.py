@@ -181,10 +181,7 @@ def run(args: argparse.Namespace) -> int:
 
 def structure_of(result, args) -> sysid.ModelStructure:
     """The structure the fit chose (written into result.json and params.json)."""
-    return sysid.ModelStructure(
-        plant=result.plant, method=args.method, coulomb_smoothing=sysid.COULOMB_SMOOTHING,
-        delay=result.params.delay, criterion=result.criterion, free=tuple(result.free),
-        ties=tuple(sorted(_ties(args.tie).items())))
+    return sysid.ModelStructure.of_fit(result, method=args.method, ties=_ties(args.tie))
 def add_starts_argument(command) -> None:
     """``--starts N``: the seeded starts each fit screens (sysid.starts)."""
     from ..starts import DEFAULT_STARTS

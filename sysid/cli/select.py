@@ -162,10 +162,7 @@ def _write(target, selection, records, checks, args, *, title: str) -> None:
     from ..plots import plot_candidates
 
     best = selection.best
-    structure = sysid.ModelStructure(  # the chosen candidate's, written with its parameters
-        plant=sysid.get_plant(best.candidate.plant).spec, method=best.method,
-        coulomb_smoothing=sysid.COULOMB_SMOOTHING, delay=best.fit.params.delay,
-        criterion=best.fit.criterion, free=tuple(best.candidate.free))
+    structure = sysid.ModelStructure.of_fit(best.fit, method=best.method)  # the chosen one's
     reasons = _chosen_reasons(selection)
     document = {**selection.to_dict(), "structure": structure.to_dict(),
                 "verdict": "suspect" if reasons else "ok", "reasons": reasons,
